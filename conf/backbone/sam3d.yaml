@@ -1,0 +1,7 @@
+# SAM 3D Objects (GPU, gated checkpoints; optional extra `.[sam3d]`).
+name: sam3d
+weights: null          # path to the SAM 3D checkpoint folder (pipeline.yaml + ckpts)
+device: cuda
+batch_size: 1
+grid_resolution: 64
+attention_layer: 9

@@ -1,0 +1,7 @@
+# Embedded default: the project's small SAM-3D-shaped model (weights shipped in the repo).
+name: tiny
+weights: null          # default: stages/backbones/tiny/weights/tiny.safetensors
+device: cpu
+batch_size: 30         # objects sampled together
+grid_resolution: 32
+attention_layer: 2     # cross-attention layer read by the MV-SAM3D entropy weighting

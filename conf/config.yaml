@@ -1,0 +1,34 @@
+# obsguide: the default experiment (`python -m pipeline`): guided sampling ("ours") on the
+# embedded benchmark at high observability with the embedded backbone.
+defaults:
+  - dataset: synthetic30
+  - observability: high
+  - backbone: tiny
+  - method: ours
+  - sampler: default
+  - guidance: default
+  - render: default
+  - decode: default
+  - score: default
+  - tracking: default
+  - summary: default
+  - _self_
+  - debug: null
+
+seed: 0
+threads: 2
+paths:
+  outputs: ${repo_root:}/outputs
+  cache: ${paths.outputs}/cache
+
+hydra:
+  run:
+    dir: ${paths.outputs}/hydra/runs/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: ${paths.outputs}/hydra/sweeps/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}
+  job:
+    chdir: false
+  callbacks:
+    mlflow:
+      _target_: pipeline.callbacks.MlflowSweepCallback

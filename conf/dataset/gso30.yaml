@@ -1,0 +1,8 @@
+# GSO-30 in its on-disk format: <root>/<name>/meshes/model.obj (+ texture), z up, metres.
+name: gso30
+root: ???             # required: dataset.root=/path/to/gso
+num_objects: 30
+base_seed: 0
+mesh_resolution: 0    # unused (real meshes)
+extent: 0.9
+objects: null

@@ -1,0 +1,8 @@
+# Any folder of meshes: every sub-folder holding one mesh file (obj/glb/ply/stl) is an object.
+name: mesh_folder
+root: ???             # required: dataset.root=/path/to/folder
+num_objects: null     # all objects
+base_seed: 0
+mesh_resolution: 0
+extent: 0.9
+objects: null

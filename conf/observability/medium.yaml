@@ -1,0 +1,3 @@
+# medium observability: 2 randomly chosen view(s), nested inside the higher levels (paper, "Benchmark").
+name: medium
+num_views: 2

@@ -1,0 +1,48 @@
+# Retraining the embedded backbone: `python -m pipeline.train` (overrides: train.seed=1 ...)
+defaults:
+  - _self_
+threads: 2
+output: null          # default: stages/backbones/tiny/weights/tiny.safetensors
+train:
+  seed: 0
+  n_objects: 2400
+  views_per_object: 3
+  mesh_resolution: 48
+  workers: 2
+  vae_steps: 700
+  vae_batch: 32
+  vae_lr: 1.0e-3
+  kl_weight: 1.0e-4
+  flow_steps: 2500
+  flow_batch: 48
+  flow_lr: 4.0e-4
+  cond_dropout: 0.1
+  pointmap_prob: 0.5
+  ema_decay: 0.998
+  vae_max_minutes: 20.0    # wall-clock caps per phase (the step counts normally end first)
+  flow_max_minutes: 55.0
+views:
+  size: 256
+  focal: 280.0
+  distance: 1.6
+  elevation_min: 5.0
+  elevation_max: 60.0
+model:
+  grid: 32
+  latent: 8
+  channels: 8
+  patch: 2
+  width: 128
+  depth: 6
+  heads: 4
+  image: 64
+  feat: 48
+  sub: 4
+tracking:
+  enabled: false
+  uri: null
+hydra:
+  run:
+    dir: outputs/hydra/train/${now:%Y-%m-%d_%H-%M-%S}
+  job:
+    chdir: false

@@ -1,0 +1,1 @@
+"""obsguide plumbing: Hydra entry point, stage runner, cache, tracking, report, benchmark."""

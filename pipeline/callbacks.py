@@ -1,0 +1,140 @@
+"""Hydra callback that opens one MLflow parent run per multirun and closes it with a summary.
+
+Configure it under `hydra.callbacks`:
+
+    hydra:
+      callbacks:
+        mlflow:
+          _target_: pipeline.callbacks.MlflowSweepCallback
+          experiment: obsguide
+
+Hydra calls on_multirun_start/on_multirun_end in the launching process, before the first job and
+after the last (basic, joblib and submitit launchers alike); jobs find the parent through
+`job_parent_run()`. on_job_start/on_job_end run in the job processes and are not used.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import logging
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from hydra.experimental.callback import Callback
+from omegaconf import DictConfig, OmegaConf
+
+from pipeline.tracking import (
+    PARENT_RUN_ENV,
+    JobRun,
+    find_child_runs,
+    mark_stale_runs,
+    read_parent_run,
+    resolve_tracking_uri,
+    write_parent_run,
+)
+
+_log = logging.getLogger(__name__)
+
+
+def job_parent_run() -> dict[str, str | None] | None:
+    """Inside a Hydra job: the parent run of its multirun ({"run_id", "experiment", "uri"}), or None.
+
+    None outside Hydra and in single runs, where a leftover sweep dir must not adopt the run.
+    """
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    if not HydraConfig.initialized():
+        return None
+    hydra_cfg = HydraConfig.get()
+    if hydra_cfg.mode != RunMode.MULTIRUN:
+        return None
+    return read_parent_run(hydra_cfg.sweep.dir)
+
+
+def _summary_csv(runs: list[Any]) -> str:
+    """One row per child run: id, name, status and its latest value of every metric."""
+    metrics = sorted({name for run in runs for name in run.data.metrics})
+    out = io.StringIO()
+    writer = csv.writer(out)
+    writer.writerow(["run_id", "run_name", "status", *metrics])
+    for run in runs:
+        values = [run.data.metrics.get(name, "") for name in metrics]
+        writer.writerow([run.info.run_id, run.info.run_name, run.info.status, *values])
+    return out.getvalue()
+
+
+class MlflowSweepCallback(Callback):
+    """Parent MLflow run for a Hydra multirun: started before the jobs, summarised after them.
+
+    Settings come from the composed config: `tracking.enabled` (false skips everything),
+    `tracking.uri` (see resolve_tracking_uri), `tracking.experiment` (else this callback's
+    `experiment`), `tracking.sweep_name` (else `<hydra.job.name>-<timestamp>`). MLflow failures are
+    logged, never raised: tracking must not kill a sweep.
+
+    The parent ends FINISHED even when children failed: its metrics children_finished,
+    children_failed and children_total, and summary.csv, say how the sweep went.
+    """
+
+    def __init__(self, experiment: str = "obsguide", enabled: bool = True) -> None:
+        """Default experiment name, and a switch to turn the callback off from the config."""
+        self.experiment = experiment
+        self.enabled = enabled
+        self._parent: JobRun | None = None
+
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        """Close stale runs, start the parent run, publish its id to the jobs."""
+        if not self.enabled or not OmegaConf.select(config, "tracking.enabled", default=True):
+            return
+        try:
+            self._parent = self._start_parent(config)
+        except Exception:
+            _log.exception("MLflow parent run not started; the sweep goes on without one")
+
+    def _start_parent(self, config: DictConfig) -> JobRun:
+        """Start the parent run, write PARENT_RUN_FILE into the sweep dir and set PARENT_RUN_ENV."""
+        uri = resolve_tracking_uri(OmegaConf.select(config, "tracking.uri", default=None))
+        experiment = OmegaConf.select(config, "tracking.experiment", default=None) or self.experiment
+        job_name = OmegaConf.select(config, "hydra.job.name", default=None) or "sweep"
+        default_name = f"{job_name}-{time.strftime('%Y%m%d-%H%M%S')}"
+        name = OmegaConf.select(config, "tracking.sweep_name", default=None) or default_name
+        sweep_dir = Path(str(config.hydra.sweep.dir))
+        sweeper_params = OmegaConf.select(config, "hydra.sweeper.params", default=None)
+        tags = {
+            "obsguide.kind": "sweep",
+            "obsguide.overrides": " ".join(OmegaConf.select(config, "hydra.overrides.task", default=[]) or []),
+            "obsguide.sweep_dir": str(sweep_dir.absolute()),
+        }
+        if sweeper_params:
+            tags["obsguide.sweeper_params"] = str(OmegaConf.to_container(sweeper_params, resolve=True))
+        parent = JobRun(uri, experiment, name, tags=tags).start()
+        write_parent_run(sweep_dir, parent.run_id, experiment, uri)
+        os.environ[PARENT_RUN_ENV] = parent.run_id
+        _log.info("MLflow parent run %s (%s) in experiment %r at %s", parent.run_id, name, experiment, uri)
+        return parent
+
+    def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
+        """Log summary.csv and the child counts on the parent, then end it FINISHED."""
+        parent, self._parent = self._parent, None
+        if parent is None:
+            return
+        if os.environ.get(PARENT_RUN_ENV) == parent.run_id:
+            del os.environ[PARENT_RUN_ENV]
+        try:
+            mark_stale_runs(parent.uri, parent.experiment_id)
+            children = find_child_runs(parent.uri, parent.run_id)
+            statuses = [run.info.status for run in children]
+            parent.log_text(_summary_csv(children), "summary.csv")
+            parent.log_metrics(
+                {
+                    "children_finished": statuses.count("FINISHED"),
+                    "children_failed": statuses.count("FAILED"),
+                    "children_total": len(children),
+                }
+            )
+            parent.end("FINISHED")
+        except Exception:
+            _log.exception("MLflow parent run %s not summarised or ended", parent.run_id)

@@ -1,0 +1,76 @@
+"""`python -m pipeline.train`: retrain the embedded backbone from scratch (Hydra config `train`).
+
+Writes the shipped weights and their provenance JSON; logs losses to MLflow.
+"""
+from __future__ import annotations
+
+import datetime as dt
+import time
+from pathlib import Path
+
+import hydra
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from stages.backbones.tiny.backbone import DEFAULT_WEIGHTS, save_weights
+from stages.backbones.tiny.model import TinyConfig
+from stages.backbones.tiny.train import (TrainSettings, ViewSettings, build_training_set, encode_all,
+                                          settings_dict, train_flow, train_vae)
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _logger(cfg: DictConfig):
+    if not cfg.tracking.enabled:
+        return lambda metrics, step: None, None
+    from pipeline.tracking import JobRun, resolve_tracking_uri
+
+    run = JobRun(resolve_tracking_uri(cfg.tracking.uri), "train_tiny", f"train_seed{cfg.train.seed}",
+                 params=OmegaConf.to_container(cfg.train, resolve=True), tags={"obsguide.kind": "train"}, parent_run_id=None)
+    return run.log_metrics, run
+
+
+@hydra.main(config_path="../conf", config_name="train", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    """Build the training set, train VAE then flow, save weights + provenance."""
+    torch.set_num_threads(cfg.threads)
+    settings = TrainSettings(**OmegaConf.to_container(cfg.train, resolve=True))
+    views = ViewSettings(**OmegaConf.to_container(cfg.views, resolve=True))
+    model = TinyConfig(**OmegaConf.to_container(cfg.model, resolve=True))
+    start = time.time()
+    log, run = _logger(cfg)
+    ctx = run if run is not None else _Null()
+    with ctx:
+        data_path = REPO / "outputs" / "train_data" / f"train_n{settings.n_objects}_v{settings.views_per_object}_m{settings.mesh_resolution}.npz"
+        data = build_training_set(settings, model, views, data_path)
+        grids = np.unpackbits(data["occ"], axis=1)[:, : model.grid ** 3]
+        occ = torch.from_numpy(grids).view(-1, model.grid, model.grid, model.grid).bool()
+        vae, vae_losses = train_vae(occ, settings, model, log, time.time() + settings.vae_max_minutes * 60)
+        latents = encode_all(vae, occ)
+        mean, std = latents.mean(dim=(0, 1)), latents.std(dim=(0, 1)).clamp_min(1e-3)
+        normalised = (latents - mean) / std
+        flow, flow_losses = train_flow(normalised, data, settings, model, log, time.time() + settings.flow_max_minutes * 60)
+        out = Path(cfg.output) if cfg.output else DEFAULT_WEIGHTS
+        provenance = settings_dict(settings, model, views) | {
+            "final_losses": vae_losses | flow_losses, "minutes": (time.time() - start) / 60,
+            "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+            "torch": torch.__version__, "threads": cfg.threads,
+            "note": "trained on the synthetic training split only (seeds disjoint from the 30 evaluation objects)"}
+        save_weights(out, vae, flow, mean, std, provenance)
+        if run is not None:
+            log(vae_losses | flow_losses, 0)
+            run.log_artifact(str(out.with_suffix(".json")))
+        print(f"saved {out} ({out.stat().st_size / 1e6:.1f} MB) after {provenance['minutes']:.1f} min")
+
+
+class _Null:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+if __name__ == "__main__":
+    main()

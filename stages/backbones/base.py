@@ -1,0 +1,125 @@
+"""The backbone interface guidance needs, in the project's single convention.
+
+Time t in [0, 1], t = 0 noise, t = 1 data; linear path x_t = (1 - t) x0 + t x1; the
+clean estimate is x1_hat = x_t + (1 - t) v. Latents are dicts keyed by modality; the shape
+modality ``"shape"`` holds tokens (B, L^3, C) with token index x * L^2 + y * L + z.
+Adapters (SAM 3D, TRELLIS) convert their own conventions to these at this boundary only.
+"""
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+Latent = dict[str, torch.Tensor]
+
+
+@dataclass
+class ViewBatch:
+    """Conditioning views, one per batch element, in the canonical frame.
+
+    rgb (B,3,H,W) in [0,1]; mask (B,1,H,W) in {0,1}; pointmap (B,3,H,W) canonical XYZ with
+    NaN where missing (all NaN = no pointmap); K (B,3,3) for this image size;
+    world_to_cam (B,4,4) OpenCV convention.
+    """
+
+    rgb: torch.Tensor
+    mask: torch.Tensor
+    pointmap: torch.Tensor
+    K: torch.Tensor
+    world_to_cam: torch.Tensor
+
+    def __len__(self) -> int:
+        return self.rgb.shape[0]
+
+    def index(self, idx: torch.Tensor | slice | list[int]) -> "ViewBatch":
+        """Sub-batch (used by CFG batching and multi-view fusion)."""
+        return ViewBatch(self.rgb[idx], self.mask[idx], self.pointmap[idx], self.K[idx], self.world_to_cam[idx])
+
+    def without_pointmap(self) -> "ViewBatch":
+        """The same views with the pointmap removed (the default prior path)."""
+        return ViewBatch(self.rgb, self.mask, torch.full_like(self.pointmap, float("nan")), self.K, self.world_to_cam)
+
+
+def time_grid(steps: int, rescale_t: float = 3.0) -> torch.Tensor:
+    """SAM 3D's warped time grid: linspace(0, 1, steps + 1) mapped by s / (1 + (r - 1)(1 - s)).
+
+    With r > 1 the grid is finer near t = 0 (noise) and coarser near t = 1 (data).
+    """
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    if rescale_t <= 0:
+        raise ValueError(f"rescale_t must be > 0, got {rescale_t}")
+    s = torch.linspace(0.0, 1.0, steps + 1, dtype=torch.float64)
+    return (s / (1.0 + (rescale_t - 1.0) * (1.0 - s))).float()
+
+
+def cfg_combine(v_cond: torch.Tensor, v_uncond: torch.Tensor, strength: float) -> torch.Tensor:
+    """Classifier-free guidance as SAM 3D applies it: (1 + s) v_cond - s v_uncond."""
+    return (1.0 + strength) * v_cond - strength * v_uncond
+
+
+def cfg_active(t: float, interval: tuple[float, float]) -> bool:
+    """Whether CFG applies at time t (interval in our time units, inclusive)."""
+    return interval[0] <= t <= interval[1]
+
+
+def tokens_to_grid(tokens: torch.Tensor, L: int) -> torch.Tensor:
+    """(B, L^3, C) tokens in x*L^2 + y*L + z order -> (B, C, L, L, L) with dims (x, y, z)."""
+    B, N, C = tokens.shape
+    if N != L ** 3:
+        raise ValueError(f"expected {L ** 3} tokens, got {N}")
+    return tokens.transpose(1, 2).reshape(B, C, L, L, L)
+
+
+def grid_to_tokens(grid: torch.Tensor) -> torch.Tensor:
+    """Inverse of :func:`tokens_to_grid`."""
+    B, C = grid.shape[:2]
+    return grid.reshape(B, C, -1).transpose(1, 2)
+
+
+class Backbone(ABC):
+    """What samplers, guidance and baselines need from an image-to-3D flow model."""
+
+    name: str
+    latent_resolution: int
+    latent_channels: int
+    grid_resolution: int
+    device: torch.device = torch.device("cpu")
+
+    @abstractmethod
+    def condition(self, views: ViewBatch) -> Any:
+        """Encode conditioning views once per sample (reused every step)."""
+
+    @abstractmethod
+    def velocity(self, x: Latent, t: torch.Tensor, cond: Any, cfg_strength: float = 0.0,
+                 cfg_interval: tuple[float, float] = (0.0, 1.0), return_attention: bool = False
+                 ) -> Latent | tuple[Latent, list[torch.Tensor]]:
+        """Velocity (CFG applied when active at t), differentiable in x["shape"].
+
+        With return_attention, also the per-layer cross-attention over image tokens,
+        each (B, N_latent_tokens, N_image_tokens), averaged over heads.
+        """
+
+    @abstractmethod
+    def decode_logits(self, shape: torch.Tensor) -> torch.Tensor:
+        """Shape tokens (B, L^3, C) -> occupancy logits (B, R, R, R) in the canonical frame."""
+
+    @abstractmethod
+    def encode_occupancy(self, grid: torch.Tensor) -> torch.Tensor:
+        """Occupancy (B, R, R, R) -> shape tokens (posterior mean), for latent initialisation."""
+
+    @abstractmethod
+    def stack_conditions(self, conds: list[Any]) -> Any:
+        """Per-view conditionings of B objects -> one batch of B * V, object-major."""
+
+    def token_attention(self, attention: torch.Tensor) -> torch.Tensor:
+        """Map one layer's attention (B, N_model_tokens, P) to latent tokens (B, L^3, P)."""
+        return attention
+
+    def noise(self, batch: int, generator: torch.Generator) -> Latent:
+        """Initial noise of the latent dict (drawn on CPU so seeds match across devices)."""
+        shape = torch.randn(batch, self.latent_resolution ** 3, self.latent_channels, generator=generator)
+        return {"shape": shape.to(self.device)}

@@ -1,0 +1,141 @@
+"""The embedded default backbone (``backbone=tiny``) behind the common interface."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+
+from stages.backbones.base import Backbone, Latent, ViewBatch, cfg_active, cfg_combine
+from stages.backbones.tiny.model import VAE, Conditioning, FlowDiT, TinyConfig
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+DEFAULT_WEIGHTS = WEIGHTS_DIR / "tiny.safetensors"
+
+
+def save_weights(path: Path, vae: VAE, flow: FlowDiT, latent_mean: torch.Tensor, latent_std: torch.Tensor,
+                 provenance: dict) -> None:
+    """Write weights (safetensors) and provenance JSON side by side, atomically."""
+    from safetensors.torch import save_file
+
+    tensors = {f"vae.{k}": v.contiguous() for k, v in vae.state_dict().items()}
+    tensors.update({f"flow.{k}": v.contiguous() for k, v in flow.state_dict().items()})
+    tensors["latent_mean"], tensors["latent_std"] = latent_mean.contiguous(), latent_std.contiguous()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    save_file(tensors, str(tmp), metadata={"config": json.dumps(provenance["model"])})
+    tmp.replace(path)
+    meta = path.with_suffix(".json")
+    meta_tmp = meta.with_name(meta.name + ".tmp")
+    meta_tmp.write_text(json.dumps(provenance, indent=2))
+    meta_tmp.replace(meta)
+
+
+class TinyBackbone(Backbone):
+    """Small SAM-3D-shaped model trained by this project; runs on a laptop CPU.
+
+    Latents exposed to samplers are normalised per channel (zero mean, unit variance over
+    the training set), as SAM 3D's and TRELLIS' latents are; decode/encode undo that.
+    """
+
+    name = "tiny"
+
+    def __init__(self, vae: VAE, flow: FlowDiT, latent_mean: torch.Tensor, latent_std: torch.Tensor,
+                 device: str = "cpu"):
+        self.vae, self.flow = vae.eval().to(device), flow.eval().to(device)
+        for module in (self.vae, self.flow):
+            module.requires_grad_(False)
+        self.cfg: TinyConfig = flow.cfg
+        self.latent_resolution, self.latent_channels, self.grid_resolution = self.cfg.latent, self.cfg.channels, self.cfg.grid
+        self.device = torch.device(device)
+        self.mean, self.std = latent_mean.to(device), latent_std.to(device)
+
+    @classmethod
+    def load(cls, path: str | Path = DEFAULT_WEIGHTS, device: str = "cpu") -> "TinyBackbone":
+        """Load shipped weights (safetensors: no pickle, nothing executed on load)."""
+        from safetensors import safe_open
+        from safetensors.torch import load_file
+
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"tiny backbone weights not found at {path}; train them with `python -m pipeline.train`")
+        with safe_open(str(path), "pt") as f:
+            cfg = TinyConfig(**json.loads(f.metadata()["config"]))
+        tensors = load_file(str(path))
+        vae, flow = VAE(cfg), FlowDiT(cfg)
+        vae.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("vae.")})
+        flow.load_state_dict({k[5:]: v for k, v in tensors.items() if k.startswith("flow.")})
+        return cls(vae, flow, tensors["latent_mean"], tensors["latent_std"], device)
+
+    @classmethod
+    def random(cls, seed: int = 0, cfg: TinyConfig | None = None) -> "TinyBackbone":
+        """Untrained tiny model for tests only (never presented as a result)."""
+        torch.manual_seed(seed)
+        cfg = cfg or TinyConfig()
+        return cls(VAE(cfg), FlowDiT(cfg), torch.zeros(cfg.channels), torch.ones(cfg.channels))
+
+    def _resize(self, views: ViewBatch) -> ViewBatch:
+        size = self.cfg.image
+        H = views.rgb.shape[-1]
+        if H == size:
+            return views
+        if H % size:
+            raise ValueError(f"view size {H} is not a multiple of the model's {size}")
+        f = H // size
+        K = views.K.clone()
+        K[:, :2] /= f
+        return ViewBatch(F.avg_pool2d(views.rgb, f), F.avg_pool2d(views.mask, f),
+                         views.pointmap[..., f // 2::f, f // 2::f], K, views.world_to_cam)
+
+    def condition(self, views: ViewBatch) -> Conditioning:
+        """Camera-aware conditioning, computed once per sample."""
+        v = self._resize(views)
+        with torch.no_grad():
+            return self.flow.encode_condition(v.rgb.to(self.device), v.mask.to(self.device), v.pointmap.to(self.device),
+                                              v.K.to(self.device).float(), v.world_to_cam.to(self.device).float())
+
+    def stack_conditions(self, conds: list[Conditioning]) -> Conditioning:
+        """Interleave V per-view conditionings into (B * V) in object-major order."""
+        def stack(name: str) -> torch.Tensor:
+            return torch.stack([getattr(c, name) for c in conds], dim=1).flatten(0, 1)
+
+        return Conditioning(stack("proj"), stack("tokens"), stack("glob"))
+
+    def velocity(self, x: Latent, t: torch.Tensor, cond: Conditioning, cfg_strength: float = 0.0,
+                 cfg_interval: tuple[float, float] = (0.0, 1.0), return_attention: bool = False):
+        """Shape velocity with CFG batched as one forward pass of 2B when active."""
+        shape = x["shape"]
+        B = shape.shape[0]
+        t = t.expand(B) if t.dim() == 1 and t.numel() == 1 else t.reshape(B)
+        use_cfg = cfg_strength != 0 and cfg_active(float(t[0]), cfg_interval)
+        if use_cfg:
+            null = self.flow.null_condition(B)
+            both = Conditioning(torch.cat([cond.proj, null.proj]), torch.cat([cond.tokens, null.tokens]),
+                                torch.cat([cond.glob, null.glob]))
+            out = self.flow(torch.cat([shape, shape]), torch.cat([t, t]), both, want_weights=return_attention)
+            v_all, weights = out if return_attention else (out, None)
+            v = cfg_combine(v_all[:B], v_all[B:], cfg_strength)
+            weights = [w[:B] for w in weights] if weights else None
+        else:
+            out = self.flow(shape, t, cond, want_weights=return_attention)
+            v, weights = out if return_attention else (out, None)
+        return ({"shape": v}, weights) if return_attention else {"shape": v}
+
+    def token_attention(self, attention: torch.Tensor) -> torch.Tensor:
+        """Each transformer token is a 2^3 patch of latent cells: broadcast its attention to them."""
+        B, N, P = attention.shape
+        width = self.cfg.channels * self.cfg.patch ** 3
+        per_patch = attention.transpose(1, 2).reshape(B * P, N, 1).expand(-1, -1, width)
+        cells = self.flow.unpatchify(per_patch.contiguous())[..., 0]
+        return cells.reshape(B, P, -1).transpose(1, 2)
+
+    def decode_logits(self, shape: torch.Tensor) -> torch.Tensor:
+        """Normalised shape tokens -> occupancy logits (B, 32, 32, 32)."""
+        return self.vae.decode(shape * self.std + self.mean)
+
+    def encode_occupancy(self, grid: torch.Tensor) -> torch.Tensor:
+        """Occupancy -> normalised posterior-mean tokens."""
+        with torch.no_grad():
+            mean, _ = self.vae.encode(grid.to(self.device))
+        return (mean - self.mean) / self.std

@@ -1,0 +1,276 @@
+"""The embedded backbone's networks: a sparse-structure VAE and a small camera-aware DiT.
+
+Structure follows SAM 3D's geometry stage at small scale: occupancy 32^3 <-> latent
+8^3 x 8 (tokens in x*L^2 + y*L + z order), and a flow transformer over the latent with adaLN
+time modulation and cross-attention to image tokens. Each transformer token also receives
+the image features found where its region projects into the conditioning view, so the
+conditioning is camera-aware (the view's pose is part of the conditioning).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, asdict
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from stages.backbones.base import grid_to_tokens, tokens_to_grid
+
+
+@dataclass
+class TinyConfig:
+    """Sizes of the embedded backbone (stored with the weights)."""
+
+    grid: int = 32
+    latent: int = 8
+    channels: int = 8
+    patch: int = 2
+    width: int = 128
+    depth: int = 6
+    heads: int = 4
+    image: int = 64
+    feat: int = 48
+    sub: int = 4
+
+    def to_dict(self) -> dict:
+        """Plain dict for provenance JSON."""
+        return asdict(self)
+
+
+def _gn(c: int) -> nn.GroupNorm:
+    return nn.GroupNorm(8, c)
+
+
+class ResBlock3d(nn.Module):
+    """Two 3x3x3 convolutions with a residual connection."""
+
+    def __init__(self, c: int):
+        super().__init__()
+        self.body = nn.Sequential(_gn(c), nn.SiLU(), nn.Conv3d(c, c, 3, padding=1),
+                                  _gn(c), nn.SiLU(), nn.Conv3d(c, c, 3, padding=1))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.body(x)
+
+
+class VAE(nn.Module):
+    """Occupancy (B,R,R,R) <-> latent tokens (B, L^3, C); the decoder is kept light
+    because guidance runs it forward and backward at every sampling step."""
+
+    def __init__(self, cfg: TinyConfig):
+        super().__init__()
+        self.cfg = cfg
+        C = cfg.channels
+        self.encoder = nn.Sequential(
+            nn.Conv3d(1, 16, 3, padding=1), nn.SiLU(),
+            nn.Conv3d(16, 32, 4, stride=2, padding=1), ResBlock3d(32),
+            nn.Conv3d(32, 64, 4, stride=2, padding=1), ResBlock3d(64),
+            _gn(64), nn.SiLU(), nn.Conv3d(64, 2 * C, 1))
+        self.decoder = nn.Sequential(
+            nn.Conv3d(C, 64, 3, padding=1), ResBlock3d(64), ResBlock3d(64),
+            nn.ConvTranspose3d(64, 48, 2, stride=2), _gn(48), nn.SiLU(),
+            nn.Conv3d(48, 48, 1), _gn(48), nn.SiLU(), nn.Conv3d(48, 8, 1))
+
+    def encode(self, occ: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Posterior mean and log-variance as tokens (B, L^3, C)."""
+        h = self.encoder(occ.float().unsqueeze(1) * 2 - 1)
+        mean, logvar = h.chunk(2, dim=1)
+        return grid_to_tokens(mean), grid_to_tokens(logvar.clamp(-12, 6))
+
+    def decode(self, tokens: torch.Tensor) -> torch.Tensor:
+        """Occupancy logits (B, R, R, R); the last layer emits 2^3 sub-voxels per cell."""
+        h = self.decoder(tokens_to_grid(tokens, self.cfg.latent))
+        B, _, n, _, _ = h.shape
+        h = h.view(B, 2, 2, 2, n, n, n).permute(0, 4, 1, 5, 2, 6, 3)
+        return h.reshape(B, 2 * n, 2 * n, 2 * n)
+
+
+class ImageEncoder(nn.Module):
+    """RGB + mask + pointmap (8 channels) -> a feature map for projection and image tokens."""
+
+    def __init__(self, cfg: TinyConfig):
+        super().__init__()
+        f, w = cfg.feat, cfg.width
+        self.stem = nn.Sequential(nn.Conv2d(8, 32, 3, padding=1), nn.GELU(),
+                                  nn.Conv2d(32, f, 4, stride=2, padding=1), nn.GroupNorm(8, f), nn.GELU(),
+                                  nn.Conv2d(f, f, 3, padding=1), nn.GELU())
+        self.down = nn.Sequential(nn.Conv2d(f, 96, 4, stride=2, padding=1), nn.GroupNorm(8, 96), nn.GELU(),
+                                  nn.Conv2d(96, w, 4, stride=2, padding=1), nn.GELU())
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        fmap = self.stem(x)
+        tokens = self.down(fmap).flatten(2).transpose(1, 2)
+        return fmap, tokens
+
+
+def timestep_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
+    """Sinusoidal embedding of time already scaled by 1000 (SAM 3D's units)."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=t.device) / half)
+    args = t.float()[:, None] * freqs[None]
+    return torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
+
+
+class CrossAttention(nn.Module):
+    """Multi-head cross-attention that can return its head-averaged weights."""
+
+    def __init__(self, width: int, heads: int):
+        super().__init__()
+        self.heads = heads
+        self.q, self.kv, self.out = nn.Linear(width, width), nn.Linear(width, 2 * width), nn.Linear(width, width)
+
+    def forward(self, x: torch.Tensor, ctx: torch.Tensor, want_weights: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+        B, N, W = x.shape
+        h = self.heads
+        q = self.q(x).view(B, N, h, W // h).transpose(1, 2)
+        k, v = self.kv(ctx).view(B, ctx.shape[1], 2, h, W // h).permute(2, 0, 3, 1, 4)
+        if not want_weights:
+            y = F.scaled_dot_product_attention(q, k, v)
+            return self.out(y.transpose(1, 2).reshape(B, N, W)), None
+        attn = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(W // h), dim=-1)
+        y = (attn @ v).transpose(1, 2).reshape(B, N, W)
+        return self.out(y), attn.mean(dim=1)
+
+
+class DiTBlock(nn.Module):
+    """adaLN-zero transformer block: self-attention, cross-attention to image tokens, MLP."""
+
+    def __init__(self, width: int, heads: int):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(width, elementwise_affine=False)
+        self.attn = nn.MultiheadAttention(width, heads, batch_first=True)
+        self.norm2 = nn.LayerNorm(width)
+        self.cross = CrossAttention(width, heads)
+        self.norm3 = nn.LayerNorm(width, elementwise_affine=False)
+        self.mlp = nn.Sequential(nn.Linear(width, 4 * width), nn.GELU(approximate="tanh"), nn.Linear(4 * width, width))
+        self.ada = nn.Sequential(nn.SiLU(), nn.Linear(width, 6 * width))
+        nn.init.zeros_(self.ada[1].weight)
+        nn.init.zeros_(self.ada[1].bias)
+
+    def forward(self, x, c, ctx, want_weights: bool):
+        s1, b1, g1, s2, b2, g2 = self.ada(c)[:, None].chunk(6, dim=-1)
+        h = self.norm1(x) * (1 + s1) + b1
+        x = x + g1 * self.attn(h, h, h, need_weights=False)[0]
+        y, weights = self.cross(self.norm2(x), ctx, want_weights)
+        x = x + y
+        h = self.norm3(x) * (1 + s2) + b2
+        return x + g2 * self.mlp(h), weights
+
+
+@dataclass
+class Conditioning:
+    """Per-sample conditioning computed once: projected token features, image tokens, global vector."""
+
+    proj: torch.Tensor
+    tokens: torch.Tensor
+    glob: torch.Tensor
+
+    def index(self, idx) -> "Conditioning":
+        """Sub-batch."""
+        return Conditioning(self.proj[idx], self.tokens[idx], self.glob[idx])
+
+    def repeat(self, n: int) -> "Conditioning":
+        """Each sample repeated n times along the batch (for batched multi-view)."""
+        return Conditioning(self.proj.repeat_interleave(n, 0), self.tokens.repeat_interleave(n, 0),
+                            self.glob.repeat_interleave(n, 0))
+
+
+class FlowDiT(nn.Module):
+    """Velocity network v(t, x_t, c) over patchified latent tokens."""
+
+    def __init__(self, cfg: TinyConfig):
+        super().__init__()
+        self.cfg = cfg
+        W, P, C = cfg.width, cfg.patch, cfg.channels
+        self.n_side = cfg.latent // P
+        n_tokens = self.n_side ** 3
+        self.image = ImageEncoder(cfg)
+        self.point_mlp = nn.Sequential(nn.Linear(cfg.feat + 4, 24), nn.GELU())
+        self.proj_in = nn.Linear(24 * cfg.sub ** 3, W)
+        self.x_in = nn.Linear(C * P ** 3, W)
+        self.pos = nn.Parameter(torch.randn(1, n_tokens, W) * 0.02)
+        self.t_mlp = nn.Sequential(nn.Linear(W, W), nn.SiLU(), nn.Linear(W, W))
+        self.g_mlp = nn.Sequential(nn.Linear(W + 3, W), nn.SiLU(), nn.Linear(W, W))
+        self.null_proj = nn.Parameter(torch.zeros(1, n_tokens, W))
+        self.null_tokens = nn.Parameter(torch.randn(1, (cfg.image // 8) ** 2, W) * 0.02)
+        self.null_glob = nn.Parameter(torch.zeros(1, W))
+        self.blocks = nn.ModuleList([DiTBlock(W, cfg.heads) for _ in range(cfg.depth)])
+        self.norm_out = nn.LayerNorm(W, elementwise_affine=False)
+        self.ada_out = nn.Sequential(nn.SiLU(), nn.Linear(W, 2 * W))
+        self.out = nn.Linear(W, C * P ** 3)
+        for layer in (self.ada_out[1], self.out):
+            nn.init.zeros_(layer.weight)
+            nn.init.zeros_(layer.bias)
+        self.register_buffer("points", self._sample_points(), persistent=False)
+
+    def _sample_points(self) -> torch.Tensor:
+        """Canonical sample points, ordered (token, sub-point): (n_tokens * sub^3, 3)."""
+        n, s = self.n_side, self.cfg.sub
+        m = n * s
+        c = (torch.arange(m) + 0.5) / m - 0.5
+        g = torch.stack(torch.meshgrid(c, c, c, indexing="ij"), -1)
+        g = g.view(n, s, n, s, n, s, 3).permute(0, 2, 4, 1, 3, 5, 6)
+        return g.reshape(-1, 3)
+
+    def patchify(self, tokens: torch.Tensor) -> torch.Tensor:
+        """(B, L^3, C) -> (B, n^3, C * P^3)."""
+        B = tokens.shape[0]
+        n, P, C = self.n_side, self.cfg.patch, self.cfg.channels
+        g = tokens_to_grid(tokens, self.cfg.latent).view(B, C, n, P, n, P, n, P)
+        return g.permute(0, 2, 4, 6, 1, 3, 5, 7).reshape(B, n ** 3, C * P ** 3)
+
+    def unpatchify(self, x: torch.Tensor) -> torch.Tensor:
+        """Inverse of :meth:`patchify`."""
+        B = x.shape[0]
+        n, P, C = self.n_side, self.cfg.patch, self.cfg.channels
+        g = x.view(B, n, n, n, C, P, P, P).permute(0, 4, 1, 5, 2, 6, 3, 7)
+        return grid_to_tokens(g.reshape(B, C, n * P, n * P, n * P))
+
+    def encode_condition(self, rgb, mask, pointmap, K, world_to_cam) -> Conditioning:
+        """Camera-aware conditioning for views already resized to cfg.image."""
+        valid = torch.isfinite(pointmap).all(dim=1, keepdim=True).float()
+        xyz = torch.nan_to_num(pointmap, nan=0.0) * valid
+        fmap, tokens = self.image(torch.cat([rgb * 2 - 1, mask, xyz, valid], dim=1))
+        proj = self._projected_features(fmap, mask, xyz, valid, K, world_to_cam)
+        center = -world_to_cam[:, :3, :3].transpose(1, 2) @ world_to_cam[:, :3, 3:]
+        direction = F.normalize(center[..., 0], dim=-1)
+        glob = torch.cat([tokens.mean(dim=1), direction], dim=-1)
+        return Conditioning(proj=proj, tokens=tokens, glob=glob)
+
+    def _projected_features(self, fmap, mask, xyz, valid, K, w2c) -> torch.Tensor:
+        B = fmap.shape[0]
+        size = self.cfg.image
+        pts = self.points[None].expand(B, -1, -1)
+        cam = pts @ w2c[:, :3, :3].transpose(1, 2) + w2c[:, None, :3, 3]
+        z = cam[..., 2].clamp_min(1e-3)
+        u = K[:, None, 0, 0] * cam[..., 0] / z + K[:, None, 0, 2]
+        v = K[:, None, 1, 1] * cam[..., 1] / z + K[:, None, 1, 2]
+        grid = torch.stack([u / size * 2 - 1, v / size * 2 - 1], dim=-1)[:, :, None]
+        inside = ((grid.abs() <= 1).all(dim=-1).float())
+        feat = F.grid_sample(fmap, grid, align_corners=False).squeeze(-1).transpose(1, 2)
+        m = F.grid_sample(mask, grid, align_corners=False).squeeze(-1).transpose(1, 2)
+        obs_cam = torch.einsum("bij,bjhw->bihw", w2c[:, :3, :3], xyz) + w2c[:, :3, 3, None, None]
+        obs_z = torch.cat([obs_cam[:, 2:3] * valid, valid], dim=1)
+        zs = F.grid_sample(obs_z, grid, mode="nearest", align_corners=False).squeeze(-1).transpose(1, 2)
+        dz = ((z[..., None] - zs[..., :1]) * 8).clamp(-4, 4) * zs[..., 1:]
+        per_point = self.point_mlp(torch.cat([feat, m, inside, dz, zs[..., 1:]], dim=-1))
+        return self.proj_in(per_point.reshape(B, self.n_side ** 3, -1))
+
+    def null_condition(self, batch: int) -> Conditioning:
+        """The learned unconditional embedding (CFG and conditioning dropout)."""
+        W = self.cfg.width
+        return Conditioning(self.null_proj.expand(batch, -1, -1), self.null_tokens.expand(batch, -1, -1),
+                            torch.cat([self.null_glob, torch.zeros(1, 3, device=self.null_glob.device)], -1).expand(batch, W + 3))
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: Conditioning, want_weights: bool = False):
+        """Velocity tokens (B, L^3, C) for latent tokens x at time t in [0, 1] (scaled x1000 inside)."""
+        h = self.x_in(self.patchify(x)) + self.pos + cond.proj
+        c = self.t_mlp(timestep_embedding(t * 1000.0, self.cfg.width)) + self.g_mlp(cond.glob)
+        weights = []
+        for block in self.blocks:
+            h, w = block(h, c, cond.tokens, want_weights)
+            weights.append(w)
+        shift, scale = self.ada_out(c)[:, None].chunk(2, dim=-1)
+        out = self.unpatchify(self.out(self.norm_out(h) * (1 + scale) + shift))
+        return (out, weights) if want_weights else out

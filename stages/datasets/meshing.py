@@ -1,0 +1,82 @@
+"""Mesh utilities shared by every dataset: normalisation into the canonical cube,
+loading with clear errors, and solid occupancy grids.
+
+Canonical frame (facts.md): the cube [-0.5, 0.5]^3, z up; voxel i of a grid of R has its
+centre at (i + 0.5) / R - 0.5; grid dims are (x, y, z).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from scipy import ndimage
+
+MESH_SUFFIXES = (".obj", ".glb", ".gltf", ".ply", ".stl", ".off")
+
+
+class MeshError(ValueError):
+    """A mesh file that cannot be used (missing, unreadable, empty, no faces)."""
+
+
+def load_mesh(path: str | Path) -> trimesh.Trimesh:
+    """Load one mesh file (scenes are flattened), raising MeshError naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise MeshError(f"mesh file not found: {path}")
+    try:
+        loaded = trimesh.load(path, process=False)
+    except Exception as exc:  # trimesh raises many types for broken files
+        raise MeshError(f"cannot read mesh {path}: {exc}") from exc
+    if isinstance(loaded, trimesh.Scene):
+        geoms = [g for g in loaded.dump(concatenate=False) if isinstance(g, trimesh.Trimesh)]
+        if not geoms:
+            raise MeshError(f"mesh {path} contains no triangle geometry")
+        loaded = trimesh.util.concatenate(geoms)
+    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.vertices) == 0:
+        raise MeshError(f"mesh {path} is empty")
+    if len(loaded.faces) == 0:
+        raise MeshError(f"mesh {path} has no faces")
+    if not np.all(np.isfinite(loaded.vertices)):
+        raise MeshError(f"mesh {path} has non-finite vertices")
+    return loaded
+
+
+def normalize_to_canonical(mesh: trimesh.Trimesh, extent: float = 0.9) -> trimesh.Trimesh:
+    """Centre the bounding box at the origin and scale its largest side to ``extent``."""
+    lo, hi = mesh.bounds
+    size = float((hi - lo).max())
+    if not np.isfinite(size) or size <= 0:
+        raise MeshError("mesh has a degenerate bounding box")
+    out = mesh.copy()
+    out.apply_translation(-(lo + hi) / 2)
+    out.apply_scale(extent / size)
+    return out
+
+
+def voxel_centers(resolution: int) -> np.ndarray:
+    """Centres of a resolution^3 grid in the canonical frame, shape (R, R, R, 3), dims (x, y, z)."""
+    c = (np.arange(resolution) + 0.5) / resolution - 0.5
+    return np.stack(np.meshgrid(c, c, c, indexing="ij"), axis=-1)
+
+
+def points_to_voxels(points: np.ndarray, resolution: int) -> np.ndarray:
+    """Integer voxel indices of canonical points (no bounds check)."""
+    return np.floor((np.asarray(points) + 0.5) * resolution).astype(np.int64)
+
+
+def occupancy_grid(mesh: trimesh.Trimesh, resolution: int, seed: int = 0) -> np.ndarray:
+    """Solid occupancy: voxels the surface passes through, plus the enclosed interior.
+
+    Works for any mesh (dense surface samples mark the shell; holes in the shell at this
+    resolution simply leave the interior unfilled), so every dataset uses one definition.
+    """
+    spacing = 1.0 / (3 * resolution)
+    count = int(np.clip(mesh.area / spacing ** 2, 20_000, 2_000_000))
+    pts, _ = trimesh.sample.sample_surface(mesh, count, seed=seed)
+    pts = np.concatenate([pts, mesh.vertices])
+    idx = points_to_voxels(pts, resolution)
+    idx = idx[np.all((idx >= 0) & (idx < resolution), axis=1)]
+    grid = np.zeros((resolution,) * 3, dtype=bool)
+    grid[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+    return ndimage.binary_fill_holes(grid)

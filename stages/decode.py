@@ -1,0 +1,90 @@
+"""Stage "decode": latent -> occupancy logits -> coloured mesh (.glb, .ply).
+
+Appearance for the embedded backbone: each vertex takes the colour of the first
+conditioning view that sees it (projection with a depth test against the predicted
+surface); unseen vertices take the nearest seen colour.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+import trimesh
+from scipy.spatial import cKDTree
+from skimage import measure
+
+from pipeline.stage import Stage
+from stages.rendering.cameras import Camera
+from stages.rendering.render import render_depth
+
+STAGE = Stage(
+    name="decode", version=1,
+    reads=("decode", "backbone.name", "backbone.weights"),
+    needs=("sample", "render_observations"),
+    writes=("logits.npy", "pred.glb", "pred.ply"),
+    doc="Occupancy logits and a coloured marching-cubes mesh of each sample.")
+
+
+def logits_to_mesh(logits: np.ndarray, threshold: float = 0.0, upsample: int = 1) -> trimesh.Trimesh | None:
+    """Marching cubes of logits (R,R,R) at ``threshold`` in the canonical frame; None if empty."""
+    vol = torch.from_numpy(logits.astype(np.float32))[None, None]
+    if upsample > 1:
+        vol = F.interpolate(vol, scale_factor=upsample, mode="trilinear", align_corners=False)
+    vol = vol[0, 0].numpy()
+    if not (vol > threshold).any():
+        return None
+    R = vol.shape[0]
+    padded = np.pad(vol, 1, constant_values=min(float(vol.min()), threshold) - 10.0)
+    verts, faces, _, _ = measure.marching_cubes(padded, level=threshold)
+    verts = (verts - 1 + 0.5) / R - 0.5
+    return trimesh.Trimesh(verts, faces[:, ::-1], process=True)
+
+
+def colour_from_views(mesh: trimesh.Trimesh, rgbs: list[np.ndarray], cameras: list[Camera],
+                      tolerance: float = 0.03) -> np.ndarray:
+    """Per-vertex RGBA from the views that see each vertex; the rest from the nearest seen vertex."""
+    colors = np.zeros((len(mesh.vertices), 3), np.uint8)
+    seen = np.zeros(len(mesh.vertices), bool)
+    for rgb, cam in zip(rgbs, cameras):
+        depth = render_depth(mesh, cam)
+        pc = mesh.vertices @ cam.world_to_cam[:3, :3].T + cam.world_to_cam[:3, 3]
+        z = np.maximum(pc[:, 2], 1e-6)
+        u = np.floor(cam.K[0, 0] * pc[:, 0] / z + cam.K[0, 2]).astype(int)
+        v = np.floor(cam.K[1, 1] * pc[:, 1] / z + cam.K[1, 2]).astype(int)
+        inside = (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+        ok = np.zeros_like(inside)
+        d = depth[v[inside], u[inside]]
+        ok[inside] = (d > 0) & (np.abs(d - z[inside]) < tolerance)
+        new = ok & ~seen
+        colors[new] = rgb[v[new], u[new]]
+        seen |= ok
+    if seen.any() and (~seen).any():
+        _, nearest = cKDTree(mesh.vertices[seen]).query(mesh.vertices[~seen])
+        colors[~seen] = colors[seen][nearest]
+    elif not seen.any():
+        colors[:] = 160
+    return np.concatenate([colors, np.full((len(colors), 1), 255, np.uint8)], axis=1)
+
+
+def write_entry(out: Path, logits: np.ndarray, threshold: float, upsample: int, rgbs: list[np.ndarray],
+                cameras: list[Camera]) -> None:
+    """Write logits and the coloured mesh (an empty prediction writes empty mesh files)."""
+    np.save(out / "logits.npy", logits.astype(np.float16))
+    mesh = logits_to_mesh(logits, threshold, upsample)
+    if mesh is None:
+        for name in ("pred.glb", "pred.ply"):
+            (out / name).write_bytes(b"")
+        return
+    mesh.visual.vertex_colors = colour_from_views(mesh, rgbs, cameras)
+    mesh.export(out / "pred.glb")
+    mesh.export(out / "pred.ply")
+
+
+def load_mesh(entry: Path) -> trimesh.Trimesh | None:
+    """The predicted mesh of an entry, or None for an empty prediction."""
+    path = entry / "pred.ply"
+    if path.stat().st_size == 0:
+        return None
+    return trimesh.load(path, process=False)

@@ -1,0 +1,90 @@
+"""Ray-consistent guidance of a velocity field (the paper's method, section "Guided SAM 3D").
+
+Per step: x1_hat = x_t + (1 - t) v; J = ray_nll(decode(x1_hat)); the velocity becomes
+lambda_v * v - lambda_g(t) * grad_{x_t} J. The gradient goes through the velocity network
+and the decoder (paper) or, as a cheaper option, skips the network Jacobian (FlowChef).
+Non-finite energies or gradients fall back to the unguided velocity for that sample and
+are counted.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import torch
+
+from stages.guidance.ray_likelihood import ray_nll_terms
+from stages.backbones.base import Latent
+from stages.methods.sampler import VelocityFn, clean_estimate
+
+
+EnergyFn = Callable[[torch.Tensor], tuple[torch.Tensor, dict[str, torch.Tensor]]]
+
+
+@dataclass
+class GuidanceSettings:
+    """Knobs of the guidance velocity (mirrors conf/guidance)."""
+
+    lambda_g: float
+    lambda_v: float
+    schedule: Callable[[float], float]
+    through_network: bool
+    normalize_grad: bool
+
+
+@dataclass
+class GuidanceTrace:
+    """Per-step records: energy terms, gradient and velocity norms, weight, fallbacks."""
+
+    steps: list[dict] = field(default_factory=list)
+    nonfinite_fallbacks: int = 0
+
+    def per_sample(self, b: int) -> dict:
+        """The trace of one batch element as lists (JSON-ready)."""
+        keys = ("t", "weight", "occupancy", "free", "energy", "grad_norm", "velocity_norm")
+        out = {k: [s[k] if k in ("t", "weight") else s[k][b] for s in self.steps] for k in keys}
+        out["nonfinite_fallbacks"] = [s["fallback"][b] for s in self.steps].count(True)
+        return out
+
+
+def ray_energy(decode: Callable[[torch.Tensor], torch.Tensor], obs, lambda_f: float, reduction: str,
+               terms: str) -> EnergyFn:
+    """J(x1) = occupancy + lambda_f * free-space term of ray_nll on the decoded logits (per sample)."""
+
+    def energy(x1: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        parts = ray_nll_terms(decode(x1), obs, reduction=reduction)
+        occ, free = parts["occupancy"], parts["free"]
+        total = {"occupancy": occ, "free": lambda_f * free, "both": occ + lambda_f * free}[terms]
+        return total, {"occupancy": occ.detach(), "free": free.detach()}
+
+    return energy
+
+
+def guided_velocity(base: VelocityFn, energy_fn: EnergyFn, settings: GuidanceSettings,
+                    trace: GuidanceTrace) -> VelocityFn:
+    """Wrap ``base`` so every call returns the guided velocity (works under outer no_grad)."""
+
+    def velocity(x: Latent, t: torch.Tensor, step: int) -> Latent:
+        weight = settings.lambda_g * settings.schedule(float(t))
+        with torch.enable_grad():
+            xs = x["shape"].detach().requires_grad_(True)
+            if settings.through_network:
+                v = base({**x, "shape": xs}, t, step)["shape"]
+            else:
+                with torch.no_grad():
+                    v = base(x, t, step)["shape"]
+            energy, terms = energy_fn(clean_estimate(xs, v, t))
+            grad, = torch.autograd.grad(energy.sum(), xs)
+        v = v.detach()
+        if settings.normalize_grad:
+            grad = grad * (v.flatten(1).norm(dim=1) / grad.flatten(1).norm(dim=1).clamp_min(1e-12))[:, None, None]
+        bad = ~(torch.isfinite(energy.detach()) & torch.isfinite(grad).flatten(1).all(dim=1))
+        grad = torch.where(bad[:, None, None], torch.zeros_like(grad), grad)
+        trace.nonfinite_fallbacks += int(bad.sum())
+        trace.steps.append({"t": float(t), "weight": weight, "energy": energy.detach().tolist(),
+                            "occupancy": terms["occupancy"].tolist(), "free": terms["free"].tolist(),
+                            "grad_norm": grad.flatten(1).norm(dim=1).tolist(),
+                            "velocity_norm": v.flatten(1).norm(dim=1).tolist(), "fallback": bad.tolist()})
+        return {**x, "shape": settings.lambda_v * v - weight * grad}
+
+    return velocity

@@ -1,0 +1,134 @@
+"""Image metrics for novel views: LPIPS when its weights are present, ST-LPIPS, PSNR, SSIM.
+
+``lpips`` loads its ImageNet backbone through torchvision, which downloads it on first
+use; offline that fails. LPIPS is therefore built only when torchvision's weight file is
+already in the torch hub cache, and never triggers a download. ST-LPIPS
+(``stlpips-pytorch``, shift-tolerant LPIPS) ships all its weights in its wheel and always
+works: it is a different metric, comparable between our own runs but not with published
+LPIPS numbers. Networks are built once per process and reused.
+"""
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+import torchvision
+from skimage.metrics import peak_signal_noise_ratio, structural_similarity
+
+PSNR_CAP_DB = 100.0
+"""PSNR of identical images (infinite) is reported as this finite value."""
+
+_BACKBONE_WEIGHTS = {
+    "vgg": torchvision.models.VGG16_Weights.IMAGENET1K_V1,
+    "alex": torchvision.models.AlexNet_Weights.IMAGENET1K_V1,
+    "squeeze": torchvision.models.SqueezeNet1_1_Weights.IMAGENET1K_V1,
+}
+_STLPIPS_NETS = ("vgg", "alex")
+_NETWORKS: dict[tuple[str, str, str], torch.nn.Module] = {}
+_STLPIPS_NOTE = ("reporting ST-LPIPS (shift-tolerant LPIPS, weights shipped in stlpips-pytorch), "
+                 "a different metric comparable only between our own runs")
+
+
+def backbone_weight_path(net: str) -> Path:
+    """Where torchvision caches the ImageNet weights ``lpips`` needs for backbone ``net``."""
+    if net not in _BACKBONE_WEIGHTS:
+        raise ValueError(f"unknown LPIPS backbone {net!r}; expected one of {sorted(_BACKBONE_WEIGHTS)}")
+    return Path(torch.hub.get_dir()) / "checkpoints" / Path(_BACKBONE_WEIGHTS[net].url).name
+
+
+def _build(kind: str, net: str, device: str) -> torch.nn.Module:
+    key = (kind, net, device)
+    if key not in _NETWORKS:
+        if kind == "lpips":
+            import lpips
+
+            with warnings.catch_warnings():  # lpips still passes torchvision's deprecated `pretrained`
+                warnings.simplefilter("ignore", UserWarning)
+                model = lpips.LPIPS(net=net, verbose=False)
+        else:
+            from stlpips_pytorch import stlpips
+
+            model = stlpips.LPIPS(net=net, variant="shift_tolerant", verbose=False)
+        _NETWORKS[key] = model.eval().requires_grad_(False).to(device)
+    return _NETWORKS[key]
+
+
+def to_tensor(images: np.ndarray) -> torch.Tensor:
+    """uint8 (V,H,W,3) images -> float32 (V,3,H,W) in [-1, 1], the input LPIPS expects."""
+    return torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float().div(127.5).sub(1.0)
+
+
+def _as_batch(images: np.ndarray | list[np.ndarray]) -> np.ndarray:
+    batch = np.stack(list(images)) if isinstance(images, list) else np.asarray(images)
+    if batch.ndim != 4 or batch.shape[-1] != 3 or batch.dtype != np.uint8:
+        raise ValueError(f"expected uint8 images (V,H,W,3), got {batch.dtype} {batch.shape}")
+    return batch
+
+
+def psnr(pred: np.ndarray, gt: np.ndarray) -> float:
+    """PSNR in dB of two uint8 images, capped at PSNR_CAP_DB (identical images)."""
+    if np.array_equal(pred, gt):
+        return PSNR_CAP_DB
+    return min(float(peak_signal_noise_ratio(gt, pred, data_range=255)), PSNR_CAP_DB)
+
+
+class PerceptualMetric:
+    """LPIPS / ST-LPIPS / PSNR / SSIM between rendered and reference views of one object.
+
+    ``net`` picks the backbone of LPIPS and, unless ``fallback_net`` is given, of ST-LPIPS (vgg as in the paper; alex is about
+    3x faster on CPU; squeeze only for LPIPS, as ST-LPIPS ships no squeeze weights). LPIPS is used only if torchvision's weight file is in the hub cache
+    (``lpips_available``, ``lpips_reason`` tells why not and how to enable it). With
+    ``allow_fallback`` ST-LPIPS is always computed too; without it, missing LPIPS weights
+    raise RuntimeError. ``device`` defaults to CUDA when available.
+    """
+
+    def __init__(self, net: str = "vgg", allow_fallback: bool = True, device: str | None = None,
+                 fallback_net: str | None = None) -> None:
+        self.fallback_net = fallback_net or net
+        if allow_fallback and self.fallback_net not in _STLPIPS_NETS:
+            raise ValueError(f"ST-LPIPS has weights only for {_STLPIPS_NETS}, not {self.fallback_net!r}; use allow_fallback=False")
+        self.net = net
+        self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+        weights = backbone_weight_path(net)
+        self.lpips_available = weights.is_file()
+        self.lpips_reason = "" if self.lpips_available else (
+            f"LPIPS unavailable: torchvision's ImageNet {net} weights {weights.name} are not in the torch hub "
+            f"cache {weights.parent}; put that file there (set $TORCH_HOME, file under $TORCH_HOME/hub/checkpoints/) "
+            f"or construct lpips.LPIPS(net='{net}') once with network access")
+        if not (self.lpips_available or allow_fallback):
+            raise RuntimeError(self.lpips_reason)
+        self._lpips = _build("lpips", net, self.device) if self.lpips_available else None
+        self._stlpips = _build("stlpips", self.fallback_net, self.device) if allow_fallback else None
+
+    def describe(self) -> str:
+        """Human-readable note on which perceptual metrics are reported and why."""
+        if self._lpips is None:
+            return f"{self.lpips_reason}; {_STLPIPS_NOTE}"
+        lpips_note = f"LPIPS ({self.net}, torchvision ImageNet weights from the hub cache)"
+        return f"{lpips_note}; also {_STLPIPS_NOTE}" if self._stlpips is not None else lpips_note
+
+    @torch.inference_mode()
+    def _distance(self, model: torch.nn.Module, pred: torch.Tensor, gt: torch.Tensor) -> float:
+        return float(model(pred, gt).mean())
+
+    def compare(self, pred_images: np.ndarray | list[np.ndarray], gt_images: np.ndarray | list[np.ndarray]) -> dict:
+        """Mean over views of each metric; all views go through each network in one batch.
+
+        Images are uint8 (H,W,3) on a white background, pred and gt in the same order.
+        Keys: lpips (only when available), stlpips_<net> (with fallback), psnr, ssim.
+        """
+        pred, gt = _as_batch(pred_images), _as_batch(gt_images)
+        if pred.shape != gt.shape:
+            raise ValueError(f"prediction and ground-truth views differ in shape: {pred.shape} vs {gt.shape}")
+        pred_t, gt_t = to_tensor(pred).to(self.device), to_tensor(gt).to(self.device)
+        metrics = {}
+        if self._lpips is not None:
+            metrics["lpips"] = self._distance(self._lpips, pred_t, gt_t)
+        if self._stlpips is not None:
+            metrics[f"stlpips_{self.fallback_net}"] = self._distance(self._stlpips, pred_t, gt_t)
+        metrics["psnr"] = float(np.mean([psnr(p, g) for p, g in zip(pred, gt)]))
+        metrics["ssim"] = float(np.mean([structural_similarity(g, p, channel_axis=-1, data_range=255)
+                                         for p, g in zip(pred, gt)]))
+        return metrics

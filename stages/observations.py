@@ -1,0 +1,114 @@
+"""Partial observations: rays (camera origin -> observed surface point) in the canonical frame.
+
+Simulated ones come from the rendered depth of the selected views; users can bring their
+own as a point cloud with origins or as depth maps with cameras (a small JSON, see README).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from stages.rendering.cameras import Camera, backproject
+
+
+@dataclass
+class RaySet:
+    """Observed rays: origins (N,3), surface points (N,3), and how many inputs were dropped."""
+
+    origins: np.ndarray
+    points: np.ndarray
+    dropped_nonfinite: int = 0
+    background_origins: np.ndarray | None = None
+    background_dirs: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.origins.shape != self.points.shape or self.points.ndim != 2 or self.points.shape[1] != 3:
+            raise ValueError(f"origins and points must both be (N, 3), got {self.origins.shape} and {self.points.shape}")
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+def background_rays(depth: np.ndarray, camera: Camera, stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """Origins and unit directions of pixels that saw no surface (free-space evidence)."""
+    rows, cols = np.nonzero(depth[::stride, ::stride] <= 0)
+    u, v = cols * stride + 0.5, rows * stride + 0.5
+    K = camera.K
+    d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=1)
+    d = d_cam @ camera.cam_to_world[:3, :3].T
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return np.broadcast_to(camera.center, d.shape).copy(), d
+
+
+def from_views(depths: np.ndarray, cameras: list[Camera], indices: list[int], depth_noise: float = 0.0,
+               pixel_stride: int = 1, seed: int = 0, background: bool = False) -> RaySet:
+    """Back-project the visible depth of the chosen views, each point keeping its camera origin;
+    with ``background``, also the rays of pixels that saw nothing."""
+    if pixel_stride < 1:
+        raise ValueError(f"render.pixel_stride must be >= 1, got {pixel_stride}")
+    rng = np.random.default_rng(seed)
+    origins, points = [], []
+    for i in indices:
+        depth = depths[i].astype(np.float64).copy()
+        keep = np.zeros_like(depth, dtype=bool)
+        keep[::pixel_stride, ::pixel_stride] = True
+        depth[~keep] = 0
+        if depth_noise > 0:
+            depth = depth * (1 + rng.normal(0, depth_noise, depth.shape)) * (depth > 0)
+        pts, _ = backproject(depth, cameras[i])
+        points.append(pts)
+        origins.append(np.broadcast_to(cameras[i].center, pts.shape))
+    rays = clean(np.concatenate(origins), np.concatenate(points))
+    if background:
+        bg = [background_rays(depths[i], cameras[i], pixel_stride) for i in indices]
+        rays.background_origins = np.concatenate([b[0] for b in bg])
+        rays.background_dirs = np.concatenate([b[1] for b in bg])
+    return rays
+
+
+def clean(origins: np.ndarray, points: np.ndarray) -> RaySet:
+    """Drop rays with non-finite coordinates (counted); raise if nothing usable is left."""
+    origins, points = np.asarray(origins, np.float64), np.asarray(points, np.float64)
+    if len(points) == 0:
+        raise ValueError("observation has no points")
+    ok = np.isfinite(origins).all(axis=1) & np.isfinite(points).all(axis=1)
+    if not ok.any():
+        raise ValueError(f"observation has no finite points ({len(points)} given, all NaN/inf)")
+    return RaySet(origins[ok], points[ok], int((~ok).sum()))
+
+
+def load_user_observation(path: str | Path) -> RaySet:
+    """A user's observation file.
+
+    ``.npz`` with ``points`` (N,3) and either ``origins`` (N,3) or ``origin`` (3,); or a
+    ``.json`` listing views {"depth": "<file.npy>", "K": 3x3, "cam_to_world": 4x4} (OpenCV
+    camera axes, metric z-depth, 0 = no hit), paths relative to the JSON file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"observation file not found: {path}")
+    if path.suffix == ".npz":
+        with np.load(path) as data:
+            points = data["points"]
+            origins = data["origins"] if "origins" in data else np.broadcast_to(data["origin"], points.shape)
+        return clean(origins, points)
+    spec = json.loads(path.read_text())
+    depths, cams = [], []
+    for view in spec["views"]:
+        depth = np.load(path.parent / view["depth"])
+        cams.append(Camera.from_dict({"K": view["K"], "cam_to_world": view["cam_to_world"],
+                                      "width": depth.shape[1], "height": depth.shape[0]}))
+        depths.append(depth)
+    return from_views(np.stack(depths), cams, list(range(len(cams))))
+
+
+def voxelize_points(points: np.ndarray, resolution: int) -> np.ndarray:
+    """Occupancy grid of the voxels holding at least one point (points outside are ignored)."""
+    idx = np.floor((points + 0.5) * resolution).astype(np.int64)
+    idx = idx[np.all((idx >= 0) & (idx < resolution), axis=1)]
+    grid = np.zeros((resolution,) * 3, dtype=bool)
+    grid[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+    return grid

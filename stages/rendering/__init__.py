@@ -1,0 +1,1 @@
+"""obsguide science package."""

@@ -1,0 +1,127 @@
+"""Pinhole cameras in the canonical object frame.
+
+Convention (used by every module of the project): cameras are OpenCV-style, x right,
+y down, z forward; ``cam_to_world`` maps camera coordinates to the canonical frame
+([-0.5, 0.5]^3, z up). Intrinsics ``K`` are 3x3 with pixel centres at integer + 0.5.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Camera:
+    """One calibrated view: intrinsics, pose and image size."""
+
+    K: np.ndarray
+    cam_to_world: np.ndarray
+    width: int
+    height: int
+
+    @property
+    def center(self) -> np.ndarray:
+        """Camera centre in the canonical frame."""
+        return self.cam_to_world[:3, 3].copy()
+
+    @property
+    def world_to_cam(self) -> np.ndarray:
+        """Inverse pose (canonical -> camera)."""
+        return rigid_inverse(self.cam_to_world)
+
+    def scaled(self, width: int, height: int) -> "Camera":
+        """The same camera for an image resized to (width, height)."""
+        sx, sy = width / self.width, height / self.height
+        K = self.K.copy()
+        K[0] *= sx
+        K[1] *= sy
+        return Camera(K, self.cam_to_world.copy(), width, height)
+
+    def to_dict(self) -> dict:
+        """JSON-serialisable form."""
+        return {"K": self.K.tolist(), "cam_to_world": self.cam_to_world.tolist(),
+                "width": self.width, "height": self.height}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Camera":
+        """Inverse of :meth:`to_dict`; validates the pose is rigid."""
+        pose = np.asarray(d["cam_to_world"], dtype=np.float64)
+        check_rigid(pose)
+        return cls(np.asarray(d["K"], dtype=np.float64), pose, int(d["width"]), int(d["height"]))
+
+
+def rigid_inverse(T: np.ndarray) -> np.ndarray:
+    """Inverse of a 4x4 rigid transform."""
+    R, t = T[:3, :3], T[:3, 3]
+    out = np.eye(4)
+    out[:3, :3] = R.T
+    out[:3, 3] = -R.T @ t
+    return out
+
+
+def check_rigid(T: np.ndarray, tol: float = 1e-4) -> None:
+    """Raise ValueError unless T is a finite 4x4 rigid transform (rotation, det +1)."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"camera pose must be a finite 4x4 matrix, got shape {T.shape}")
+    R = T[:3, :3]
+    if np.abs(R @ R.T - np.eye(3)).max() > tol or abs(np.linalg.det(R) - 1) > tol:
+        raise ValueError("camera pose is not a rigid transform (rotation part not orthonormal with det +1)")
+    if np.abs(T[3] - [0, 0, 0, 1]).max() > tol:
+        raise ValueError("camera pose last row must be [0, 0, 0, 1]")
+
+
+def intrinsics(width: int, height: int, focal: float) -> np.ndarray:
+    """Pinhole intrinsics with the principal point at the image centre."""
+    return np.array([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1.0]])
+
+
+def look_at(eye: np.ndarray, target: np.ndarray = np.zeros(3), up: np.ndarray = np.array([0, 0, 1.0])) -> np.ndarray:
+    """OpenCV cam_to_world for a camera at ``eye`` looking at ``target`` with z up."""
+    forward = target - eye
+    forward = forward / np.linalg.norm(forward)
+    right = np.cross(forward, up)
+    if np.linalg.norm(right) < 1e-8:
+        right = np.cross(forward, np.array([0, 1.0, 0]))
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = right, down, forward, eye
+    return T
+
+
+def orbit_camera(azimuth_deg: float, elevation_deg: float, distance: float,
+                 width: int = 256, height: int = 256, focal: float = 280.0) -> Camera:
+    """Camera on a sphere around the origin (azimuth from +x towards +y, elevation above z=0)."""
+    az, el = np.deg2rad(azimuth_deg), np.deg2rad(elevation_deg)
+    eye = distance * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    return Camera(intrinsics(width, height, focal), look_at(eye), width, height)
+
+
+def view_direction(camera: Camera) -> np.ndarray:
+    """Unit vector from the origin to the camera centre (the view's direction)."""
+    c = camera.center
+    return c / np.linalg.norm(c)
+
+
+def angle_between_deg(a: np.ndarray, b: np.ndarray) -> float:
+    """Angle in degrees between two direction vectors."""
+    cos = float(np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b)))
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def backproject(depth: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """Canonical-frame points of pixels with depth > 0 (metric z-depth) and their pixel indices.
+
+    Returns (points (N,3), pixel_index (N,2) as (row, col)).
+    """
+    rows, cols = np.nonzero(depth > 0)
+    z = depth[rows, cols].astype(np.float64)
+    u, v = cols + 0.5, rows + 0.5
+    K = camera.K
+    x = (u - K[0, 2]) / K[0, 0] * z
+    y = (v - K[1, 2]) / K[1, 1] * z
+    pc = np.stack([x, y, z, np.ones_like(z)], axis=1)
+    pw = pc @ camera.cam_to_world.T
+    return pw[:, :3], np.stack([rows, cols], axis=1)

@@ -1,0 +1,1 @@
+"""Tests of the pipeline plumbing: stage declarations, the cache, MLflow tracking."""

@@ -1,0 +1,61 @@
+"""Cache-key invariances users rely on: sweeps reuse what they do not change."""
+from __future__ import annotations
+
+from pipeline.cache import stage_key
+from stages import align_score, decode, guided_sample, render_observations, sample_prior
+from tests.conftest import compose_config
+
+
+def keys(overrides: list[str]) -> dict[str, str]:
+    """All stage keys of one configuration, chained like the runner chains them."""
+    cfg = compose_config(overrides)
+    render = stage_key(render_observations.STAGE, cfg, {})
+    prior = stage_key(sample_prior.STAGE, cfg, {"render_observations": render})
+    guided = stage_key(guided_sample.stage_for(cfg), cfg, {"render_observations": render})
+    dec = stage_key(decode.STAGE, cfg, {"sample": guided, "render_observations": render})
+    score = stage_key(align_score.STAGE, cfg, {"decode": dec, "render_observations": render})
+    return {"render": render, "prior": prior, "guided": guided, "decode": dec, "score": score}
+
+
+def test_lambda_sweep_reuses_render_and_prior():
+    a, b = keys(["guidance.lambda_g=1"]), keys(["guidance.lambda_g=4"])
+    assert a["render"] == b["render"] and a["prior"] == b["prior"]
+    assert a["guided"] != b["guided"] and a["score"] != b["score"]
+
+
+def test_lambda_f_and_cooldown_sweeps_reuse_render_and_prior():
+    base = keys([])
+    for override in ("guidance.lambda_f=4", "guidance.schedule=constant", "guidance.cooldown_start=0.5"):
+        other = keys([override])
+        assert other["render"] == base["render"] and other["prior"] == base["prior"], override
+        assert other["guided"] != base["guided"], override
+
+
+def test_steps_sweep_reuses_observations_only():
+    a, b = keys(["sampler.steps=50"]), keys(["sampler.steps=200"])
+    assert a["render"] == b["render"]
+    assert a["prior"] != b["prior"] and a["guided"] != b["guided"]
+
+
+def test_output_dir_and_tracking_change_nothing():
+    a = keys([])
+    b = keys(["paths.outputs=/somewhere/else", "tracking.uri=sqlite:////tmp/x.db", "tracking.experiment=other",
+              "backbone.batch_size=3"])
+    assert a == b
+
+
+def test_baselines_ignore_guidance_settings():
+    for method in ("mv", "spacecontrol", "matching_cond", "prior"):
+        a, b = keys([f"method={method}", "guidance.lambda_g=1"]), keys([f"method={method}", "guidance.lambda_g=8"])
+        assert a["guided"] == b["guided"], method
+
+
+def test_single_view_baselines_ignore_observability_but_guidance_does_not():
+    assert keys(["method=matching_cond", "observability=low"])["guided"] == keys(["method=matching_cond", "observability=high"])["guided"]
+    assert keys(["observability=low"])["guided"] != keys(["observability=high"])["guided"]
+    assert keys(["observability=low"])["render"] == keys(["observability=high"])["render"]
+    assert keys(["observability=low"])["prior"] == keys(["observability=high"])["prior"]
+
+
+def test_integral_floats_share_keys():
+    assert keys(["guidance.lambda_g=4"]) == keys(["guidance.lambda_g=4.0"])

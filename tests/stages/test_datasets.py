@@ -1,0 +1,126 @@
+"""Benchmark data, loaders and simulated observations."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial import cKDTree
+
+from stages.datasets.loaders import gso30, load_dataset, mesh_folder, synthetic30
+from stages.datasets.meshing import MeshError, occupancy_grid, voxel_centers
+from stages.datasets.synthetic import object_seed, synthetic_object
+from stages.observations import clean, from_views, load_user_observation
+from stages.render_observations import candidate_cameras, object_rng, select_views
+from stages.rendering.cameras import check_rigid, orbit_camera
+from stages.rendering.render import render_mesh
+from tests.conftest import compose_config
+
+
+def test_synthetic_objects_are_deterministic_and_canonical():
+    _, a = synthetic_object("eval", 3, resolution=40)
+    _, b = synthetic_object("eval", 3, resolution=40)
+    assert np.array_equal(a.vertices, b.vertices)
+    lo, hi = a.bounds
+    assert np.all(lo >= -0.5) and np.all(hi <= 0.5)
+    assert np.isclose((hi - lo).max(), 0.9)
+
+
+def test_training_and_evaluation_seeds_never_overlap():
+    eval_seeds = {object_seed("eval", i) for i in range(30)}
+    train_seeds = {object_seed("train", i) for i in range(100_000)}
+    assert not eval_seeds & train_seeds
+
+
+def test_backprojected_depth_lies_on_the_surface():
+    _, mesh = synthetic_object("eval", 0, resolution=48)
+    cams = [orbit_camera(az, 30, 1.6, 128, 128, 140.0) for az in (0, 120)]
+    depths = np.stack([render_mesh(mesh, c).depth for c in cams])
+    rays = from_views(depths, cams, [0, 1])
+    surface, _ = trimesh.sample.sample_surface(mesh, 200_000, seed=0)
+    dist, _ = cKDTree(surface).query(rays.points)
+    assert len(rays) > 1000
+    assert np.mean(dist) < 4e-3
+    assert np.allclose(rays.origins[0], cams[0].center)
+
+
+def test_view_levels_are_nested_and_seeded():
+    cfg = compose_config([])
+    rng = object_rng(0, "obj", "views")
+    views = select_views(candidate_cameras(cfg, rng), 5, rng)
+    rng2 = object_rng(0, "obj", "views")
+    views2 = select_views(candidate_cameras(cfg, rng2), 5, rng2)
+    assert all(np.allclose(a.cam_to_world, b.cam_to_world) for a, b in zip(views, views2))
+    other = object_rng(1, "obj", "views")
+    assert not np.allclose(select_views(candidate_cameras(cfg, other), 5, other)[0].cam_to_world, views[0].cam_to_world)
+    for cam in views:
+        check_rigid(cam.cam_to_world)
+
+
+def test_occupancy_grid_of_a_box_is_solid():
+    box = trimesh.creation.box((0.5, 0.5, 0.5))
+    grid = occupancy_grid(box, 16)
+    inside = np.all(np.abs(voxel_centers(16)) < 0.25, axis=-1)
+    assert grid[inside].all()
+    assert grid.sum() <= inside.sum() * 1.6
+
+
+def _write(folder, name, mesh):
+    folder.mkdir(parents=True)
+    mesh.export(folder / name)
+
+
+def test_mesh_folder_loads_and_normalises(tmp_path):
+    _write(tmp_path / "a", "m.obj", trimesh.creation.box((2.0, 1.0, 1.0)))
+    _write(tmp_path / "b", "m.ply", trimesh.creation.icosphere(radius=3.0))
+    specs = mesh_folder(tmp_path)
+    assert [s.object_id for s in specs] == ["a", "b"]
+    mesh = specs[0].load()
+    assert np.isclose((mesh.bounds[1] - mesh.bounds[0]).max(), 0.9)
+
+
+def test_bad_folders_and_meshes_fail_naming_the_culprit(tmp_path):
+    with pytest.raises(MeshError, match="not found"):
+        mesh_folder(tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "empty" / "m.obj").write_text("")
+    with pytest.raises(MeshError, match="m.obj"):
+        mesh_folder(tmp_path)
+    (tmp_path / "empty" / "m.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
+    with pytest.raises(MeshError, match="m.obj"):
+        mesh_folder(tmp_path)
+    with pytest.raises(MeshError, match="model.obj"):
+        gso30(tmp_path)
+    with pytest.raises(MeshError, match="dataset.root"):
+        load_dataset("mesh_folder", None, None, 0, 0, 0.9)
+
+
+def test_source_fingerprint_changes_with_the_file(tmp_path):
+    _write(tmp_path / "a", "m.obj", trimesh.creation.box((1.0, 1.0, 1.0)))
+    before = mesh_folder(tmp_path)[0].entry
+    trimesh.creation.box((1.0, 2.0, 1.0)).export(tmp_path / "a" / "m.obj")
+    assert mesh_folder(tmp_path)[0].entry != before
+
+
+def test_synthetic30_bounds():
+    assert len(synthetic30(30)) == 30
+    with pytest.raises(ValueError, match="num_objects"):
+        synthetic30(31)
+
+
+def test_user_observations_drop_nans_and_reject_empty(tmp_path):
+    pts = np.random.default_rng(0).uniform(-0.3, 0.3, (100, 3))
+    pts[:7] = np.nan
+    np.savez(tmp_path / "obs.npz", points=pts, origin=np.array([0, 0, 2.0]))
+    rays = load_user_observation(tmp_path / "obs.npz")
+    assert len(rays) == 93 and rays.dropped_nonfinite == 7
+    with pytest.raises(ValueError, match="no finite"):
+        clean(np.zeros((3, 3)), np.full((3, 3), np.nan))
+    with pytest.raises(ValueError, match="no points"):
+        clean(np.zeros((0, 3)), np.zeros((0, 3)))
+
+
+def test_non_rigid_camera_pose_is_rejected():
+    pose = np.eye(4)
+    pose[0, 0] = 2.0
+    with pytest.raises(ValueError, match="rigid"):
+        check_rigid(pose)

@@ -1,0 +1,105 @@
+"""The embedded backbone: conventions (token order, time grid, CFG) and the shipped weights."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from stages.backbones.base import ViewBatch, cfg_combine, grid_to_tokens, time_grid, tokens_to_grid
+from stages.backbones.tiny.backbone import DEFAULT_WEIGHTS, TinyBackbone
+from stages.backbones.tiny.model import FlowDiT, TinyConfig
+from stages.rendering.cameras import orbit_camera
+
+
+def _views(batch: int, size: int = 64) -> ViewBatch:
+    cam = orbit_camera(30, 30, 1.6, size, size, 280.0 * size / 256)
+    g = torch.Generator().manual_seed(0)
+    return ViewBatch(torch.rand(batch, 3, size, size, generator=g), torch.ones(batch, 1, size, size),
+                     torch.full((batch, 3, size, size), float("nan")),
+                     torch.tensor(cam.K, dtype=torch.float32).repeat(batch, 1, 1),
+                     torch.tensor(cam.world_to_cam, dtype=torch.float32).repeat(batch, 1, 1))
+
+
+def test_token_order_is_x_major():
+    L = 4
+    grid = torch.arange(L ** 3, dtype=torch.float32).view(1, 1, L, L, L)
+    tokens = grid_to_tokens(grid)
+    x, y, z = 1, 2, 3
+    assert tokens[0, x * L * L + y * L + z, 0] == grid[0, 0, x, y, z]
+    assert torch.equal(tokens_to_grid(tokens, L), grid)
+
+
+def test_patchify_roundtrip_and_token_attention_broadcast():
+    backbone = TinyBackbone.random()
+    x = torch.randn(2, 512, 8)
+    assert torch.equal(backbone.flow.unpatchify(backbone.flow.patchify(x)), x)
+    attn = torch.rand(2, 64, 5)
+    cells = backbone.token_attention(attn)
+    assert cells.shape == (2, 512, 5)
+    grid = tokens_to_grid(cells, 8)
+    assert torch.allclose(grid[:, :, 0, 0, 0], attn[:, 0]) and torch.allclose(grid[:, :, 1, 1, 1], attn[:, 0])
+    assert torch.allclose(grid[:, :, 7, 7, 7], attn[:, 63])
+
+
+def test_time_grid_follows_sam3d_rescaling():
+    g = time_grid(4, 3.0)
+    s = torch.linspace(0, 1, 5)
+    assert torch.allclose(g, s / (1 + 2 * (1 - s)))
+    assert g[0] == 0 and g[-1] == 1 and torch.all(g[1:] > g[:-1])
+
+
+def test_cfg_is_the_formula_and_only_inside_its_interval():
+    backbone = TinyBackbone.random(seed=1)
+    for p in backbone.flow.parameters():
+        p.data.add_(torch.randn_like(p) * 0.05)
+    cond = backbone.condition(_views(2))
+    x = {"shape": torch.randn(2, 512, 8, generator=torch.Generator().manual_seed(3))}
+    t = torch.tensor([0.3])
+    v_c = backbone.velocity(x, t, cond)["shape"]
+    v_u = backbone.velocity(x, t, backbone.flow.null_condition(2))["shape"]
+    v = backbone.velocity(x, t, cond, cfg_strength=2.0, cfg_interval=(0.0, 0.5))["shape"]
+    assert torch.allclose(v, cfg_combine(v_c, v_u, 2.0), atol=1e-5)
+    assert torch.allclose(v, 3 * v_c - 2 * v_u, atol=1e-5)
+    outside = backbone.velocity(x, torch.tensor([0.8]), cond, cfg_strength=2.0, cfg_interval=(0.0, 0.5))["shape"]
+    assert torch.allclose(outside, backbone.velocity(x, torch.tensor([0.8]), cond)["shape"])
+
+
+def test_flow_is_deterministic_and_shaped():
+    cfg = TinyConfig()
+    torch.manual_seed(0)
+    a = FlowDiT(cfg)
+    torch.manual_seed(0)
+    b = FlowDiT(cfg)
+    views = _views(1)
+    args = (views.rgb, views.mask, views.pointmap, views.K, views.world_to_cam)
+    x, t = torch.randn(1, 512, 8), torch.tensor([0.5])
+    out_a = a(x, t, a.encode_condition(*args))
+    assert out_a.shape == (1, 512, 8)
+    assert torch.equal(out_a, b(x, t, b.encode_condition(*args)))
+
+
+def test_shipped_weights_load_and_sample_one_object_quickly():
+    assert DEFAULT_WEIGHTS.is_file() and DEFAULT_WEIGHTS.stat().st_size < 25e6
+    start = time.time()
+    backbone = TinyBackbone.load()
+    cond = backbone.condition(_views(1, 256))
+    x = backbone.noise(1, torch.Generator().manual_seed(0))
+    grid = time_grid(10)
+    with torch.no_grad():
+        for i in range(10):
+            x = {"shape": x["shape"] + (grid[i + 1] - grid[i]) * backbone.velocity(x, grid[i:i + 1], cond)["shape"]}
+        logits = backbone.decode_logits(x["shape"])
+    assert logits.shape == (1, 32, 32, 32) and torch.isfinite(logits).all()
+    assert time.time() - start < 30
+
+
+def test_shipped_vae_round_trips_a_simple_grid():
+    backbone = TinyBackbone.load()
+    grid = torch.zeros(1, 32, 32, 32)
+    grid[:, 8:24, 10:22, 4:20] = 1
+    with torch.no_grad():
+        rec = backbone.decode_logits(backbone.encode_occupancy(grid)) > 0
+    inter = (rec & grid.bool()).sum().item()
+    union = (rec | grid.bool()).sum().item()
+    assert inter / union > 0.8

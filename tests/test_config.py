@@ -1,0 +1,78 @@
+"""Every config group option and every ablation composes and validates; bad input fails early."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from hydra.errors import ConfigCompositionException
+
+from pipeline.config import CONF_DIR
+from pipeline.validate import ConfigError, validate
+from tests.conftest import compose_config
+
+GROUPS = ["dataset", "observability", "backbone", "method", "sampler", "guidance", "render", "decode", "score",
+          "tracking", "debug"]
+
+
+def _options(group: str) -> list[str]:
+    return sorted(p.stem for p in (CONF_DIR / group).glob("*.yaml"))
+
+
+@pytest.mark.parametrize("group,option", [(g, o) for g in GROUPS for o in _options(g)])
+def test_every_group_option_composes(group, option):
+    cfg = compose_config([f"{group}={option}"])
+    validate(cfg)
+    assert cfg.seed == 0
+
+
+@pytest.mark.parametrize("ablation", _options("ablation"))
+def test_every_ablation_composes_and_declares_a_sweep(ablation):
+    cfg = compose_config([f"+ablation={ablation}", "debug=default"])
+    validate(cfg)
+    assert cfg.tracking.experiment
+
+
+@pytest.mark.parametrize("row", _options("table2_row"))
+def test_table2_rows_compose(row):
+    cfg = compose_config(["+ablation=table2", f"+table2_row={row}"])
+    validate(cfg)
+    assert cfg.ablation_row == row
+
+
+def test_table2_rows_are_cumulative():
+    rows = [compose_config(["+ablation=table2", f"+table2_row={r}"]) for r in _options("table2_row")]
+    assert [(r.guidance.lambda_g, r.guidance.lambda_f, r.sampler.steps, r.guidance.schedule) for r in rows] == [
+        (1.0, 1.0, 50, "constant"), (4.0, 1.0, 50, "constant"), (4.0, 2.0, 50, "constant"),
+        (4.0, 2.0, 200, "constant"), (4.0, 2.0, 200, "cooldown")]
+
+
+def test_default_is_the_papers_final_recipe():
+    cfg = compose_config()
+    assert (cfg.method.name, cfg.dataset.name, cfg.observability.name, cfg.backbone.name) == ("ours", "synthetic30", "high", "tiny")
+    assert (cfg.guidance.lambda_g, cfg.guidance.lambda_f, cfg.sampler.steps, cfg.guidance.schedule) == (4.0, 2.0, 200, "cooldown")
+
+
+def test_unknown_key_fails_naming_it():
+    with pytest.raises(ConfigCompositionException, match="sampler.stepz"):
+        compose_config(["sampler.stepz=3"])
+
+
+def test_unknown_group_option_fails():
+    with pytest.raises(ConfigCompositionException, match="method"):
+        compose_config(["method=nonexistent"])
+
+
+@pytest.mark.parametrize("override,key", [("sampler.steps=-3", "sampler.steps"), ("guidance.lambda_g=-1", "guidance.lambda_g"),
+                                          ("guidance.lambda_f=-0.5", "guidance.lambda_f"), ("guidance.reduction=avg", "guidance.reduction"),
+                                          ("guidance.schedule=wiggle", "guidance.schedule"), ("sampler.steps=2.5", "sampler.steps"),
+                                          ("sampler.cfg_interval=[0.6,0.2]", "sampler.cfg_interval")])
+def test_bad_values_fail_naming_the_key(override, key):
+    cfg = compose_config([override])
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        validate(cfg)
+
+
+def test_ablation_files_are_global_sweeps():
+    for path in (CONF_DIR / "ablation").glob("*.yaml"):
+        text = Path(path).read_text()
+        assert "@package _global_" in text and "MULTIRUN" in text, path.name

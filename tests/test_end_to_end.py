@@ -1,0 +1,83 @@
+"""End-to-end smoke runs of the real pipeline (subprocess, debug config, shipped weights)."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def run_pipeline(args: list[str], tmp: Path, module: str = "pipeline") -> subprocess.CompletedProcess:
+    """Run `python -m <module> <args>` with outputs and tracking under ``tmp``."""
+    env = dict(os.environ, PYOPENGL_PLATFORM="egl", MLFLOW_TRACKING_URI=f"sqlite:///{tmp}/mlflow.db")
+    return subprocess.run([sys.executable, "-m", module, *args, f"paths.outputs={tmp}"], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=900)
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("e2e")
+
+
+def _runs(store: Path, experiment: str):
+    import mlflow
+
+    mlflow.set_tracking_uri(f"sqlite:///{store}/mlflow.db")
+    return mlflow.search_runs(experiment_names=[experiment])
+
+
+def test_single_run_prints_summary_and_tracks(store):
+    proc = run_pipeline(["debug=default"], store)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "CD x1e3" in proc.stdout and "prior (same objects" in proc.stdout and "MLflow run" in proc.stdout
+    runs = _runs(store, "obsguide")
+    assert len(runs) == 1 and runs.iloc[0]["status"] == "FINISHED"
+    row = runs.iloc[0]
+    assert row["params.method.name"] == "ours" and row["params.sampler.steps"] == "4"
+    assert row["metrics.cd"] > 0 and row["metrics.prior_cd"] > 0
+    assert row["tags.stage_key.guided_sample"]
+    artifacts = Path(row["artifact_uri"].replace("file://", ""))
+    assert (artifacts / "per_object.csv").is_file() and (artifacts / "config.yaml").is_file()
+    assert len((artifacts / "per_object.csv").read_text().strip().splitlines()) == 3
+
+
+def test_rerun_recomputes_nothing_and_prior_is_free(store):
+    proc = run_pipeline(["debug=default"], store)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    runs = _runs(store, "obsguide").sort_values("start_time")
+    last = runs.iloc[-1]
+    computed = [c for c in runs.columns if c.startswith("metrics.computed.")]
+    assert computed and all(last[c] == 0 for c in computed)
+    proc = run_pipeline(["debug=default", "method=prior"], store)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    prior = _runs(store, "obsguide").sort_values("start_time").iloc[-1]
+    assert prior["metrics.computed.sample_prior"] == 0 and prior["metrics.computed.align_score"] == 0
+
+
+def test_bad_override_fails_before_work(store, tmp_path):
+    proc = run_pipeline(["debug=default", "sampler.steps=-2"], tmp_path)
+    assert proc.returncode != 0 and "sampler.steps" in proc.stderr
+    assert not (tmp_path / "cache").exists()
+
+
+def test_table2_sweep_and_report(store):
+    proc = run_pipeline(["+ablation=table2", "debug=default", "dataset.num_objects=1", "-m"], store)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    runs = _runs(store, "table2")
+    parents = runs[runs["tags.obsguide.kind"] == "sweep"]
+    children = runs[runs["tags.obsguide.kind"] == "job"]
+    assert len(parents) == 1 and len(children) == 5
+    assert set(children["tags.mlflow.parentRunId"]) == {parents.iloc[0]["run_id"]}
+    assert sorted(children["params.ablation_row"]) == ["1_baseline", "2_lambda_g4", "3_lambda_f2", "4_steps200", "5_cooldown"]
+    report = run_pipeline(["table=table2"], store, module="pipeline.report")
+    assert report.returncode == 0, report.stderr[-3000:]
+    md = (store / "tables" / "table2.md").read_text()
+    for label in ("Baseline", "λg = 4", "λf = 2", "200", "cooldown"):
+        assert label in md
+    assert "missing" not in md
+    assert (store / "tables" / "table2.tex").read_text().count("\\\\") >= 6
+    assert (store / "tables" / "table2.png").is_file()
