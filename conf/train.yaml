@@ -39,7 +39,7 @@ model:
   feat: 48
   sub: 4
 tracking:
-  enabled: false
+  enabled: true
   uri: null
 hydra:
   run:

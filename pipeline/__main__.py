@@ -61,8 +61,15 @@ def _log_outputs(run, cfg: DictConfig, outcome, metrics: dict) -> None:
             run.log_artifact(str(sheet), "figures")
 
 
+def _interrupt_on_sigterm(signum, frame) -> None:
+    """SIGTERM (schedulers, preemption) ends the job like Ctrl-C: its run is marked KILLED."""
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 def run_job(cfg: DictConfig) -> dict:
     """Validate, run, track; returns the aggregate metrics."""
+    import signal
+
     import torch
 
     from pipeline.runner import Runner
@@ -70,6 +77,7 @@ def run_job(cfg: DictConfig) -> dict:
     from pipeline.tracking import JobRun, resolve_tracking_uri
 
     validate(cfg)
+    signal.signal(signal.SIGTERM, _interrupt_on_sigterm)
     torch.set_num_threads(cfg.threads)
     runner = Runner(cfg)
     name = _job_name()

@@ -145,11 +145,18 @@ def _num(v: str):
         return (1, v)
 
 
+def _header(metric: str, perceptual_name: str) -> str:
+    """Column title with the metric's direction (CD/SD x 1e3, lower is better)."""
+    level, _, base = metric.rpartition(".")
+    names = {"cd": "CD x1e3 ↓", "sd": "SD x1e3 ↓", "perceptual": f"{perceptual_name} ↓", "iou": "IoU ↑"}
+    return f"{level} {names[base]}".strip()
+
+
 def to_markdown(name: str, table: dict, perceptual_name: str) -> str:
     """A Markdown table; Table 2 also shows the paper's CD and LPIPS (SAM 3D, GSO-30)."""
     metrics = table["metrics"]
     paper = any("paper" in r for r in table["rows"])
-    head = ["row"] + [m.replace("perceptual", perceptual_name) for m in metrics]
+    head = ["row"] + [_header(m, perceptual_name) for m in metrics]
     if paper:
         head += ["paper CD", "paper LPIPS"]
     lines = [f"**{name}**", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -166,7 +173,8 @@ def to_latex(name: str, table: dict, perceptual_name: str) -> str:
     """booktabs LaTeX with the best value of each column in bold."""
     metrics = table["metrics"]
     best = {m: _best(table, m) for m in metrics}
-    head = " & ".join(m.replace("perceptual", perceptual_name).replace("_", "\\_") for m in metrics)
+    head = " & ".join(_header(m, perceptual_name).replace("_", "\\_").replace("↓", "$\\downarrow$").replace("↑", "$\\uparrow$")
+                      for m in metrics)
     body = [" & ".join([r["tex"]] + [_tex_cell(r["cells"][m], best[m]) for m in metrics]) + " \\\\" for r in table["rows"]]
     caption = CAPTION.format(perceptual=perceptual_name).replace("_", "\\_").replace(">=", "$\\geq$")
     return "\n".join(["\\begin{table}[t]", "\\centering", f"\\caption{{{name}: {caption}}}",

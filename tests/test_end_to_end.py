@@ -4,6 +4,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -65,7 +66,8 @@ def test_bad_override_fails_before_work(store, tmp_path):
 
 
 def test_table2_sweep_and_report(store):
-    proc = run_pipeline(["+ablation=table2", "debug=default", "dataset.num_objects=1", "-m"], store)
+    proc = run_pipeline(["+ablation=table2", "debug=default", "dataset.num_objects=1", "table2.short_steps=2",
+                         "table2.long_steps=4", "-m"], store)
     assert proc.returncode == 0, proc.stderr[-3000:]
     runs = _runs(store, "table2")
     parents = runs[runs["tags.obsguide.kind"] == "sweep"]
@@ -81,3 +83,31 @@ def test_table2_sweep_and_report(store):
     assert "missing" not in md
     assert (store / "tables" / "table2.tex").read_text().count("\\\\") >= 6
     assert (store / "tables" / "table2.png").is_file()
+
+
+def test_killed_run_resumes_without_recomputing_finished_entries(tmp_path):
+    env = dict(os.environ, PYOPENGL_PLATFORM="egl", MLFLOW_TRACKING_URI=f"sqlite:///{tmp_path}/mlflow.db")
+    args = [sys.executable, "-m", "pipeline", "debug=default", "sampler.steps=30", f"paths.outputs={tmp_path}"]
+    proc = subprocess.Popen(args, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    render_dir = tmp_path / "cache" / "render_observations"
+    deadline = time.time() + 300
+    while time.time() < deadline and len(list(render_dir.glob("*/*/manifest.json"))) < 2:
+        time.sleep(0.5)
+    proc.kill()
+    proc.wait()
+    assert len(list(render_dir.glob("*/*/manifest.json"))) == 2
+    done = run_pipeline(["debug=default", "sampler.steps=30"], tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    runs = _runs(tmp_path, "obsguide")
+    finished = runs[runs["status"] == "FINISHED"]
+    assert len(finished) == 1 and finished.iloc[0]["metrics.computed.render_observations"] == 0
+    assert set(runs["status"]) <= {"FINISHED", "KILLED"}
+
+
+@pytest.mark.slow
+def test_parallel_jobs_share_entries(tmp_path):
+    proc = run_pipeline(["debug=default", "guidance.lambda_g=1,2", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", "-m"], tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert len(list((tmp_path / "cache" / "sample_prior").glob("*/*/manifest.json"))) == 2
+    runs = _runs(tmp_path, "obsguide")
+    assert (runs[runs["tags.obsguide.kind"] == "job"]["status"] == "FINISHED").sum() == 2

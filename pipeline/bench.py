@@ -1,0 +1,178 @@
+"""`python -m pipeline.bench`: what guidance costs, measured on the embedded backbone.
+
+Prints a table and writes outputs/bench/bench.{json,md}. Keys: step.<batch>.{unguided_s,
+guided_s, floor_s, ratio, overhead_vs_floor} (floor = one forward + backward of the velocity
+network and the decoder alone), energy_share, rays.{build_s, per_s}, score.per_object_s with a
+breakdown, methods.<name>.per_object_s, peak_rss_mb, and the machine it ran on.
+"""
+from __future__ import annotations
+
+import os
+import platform
+import resource
+import statistics
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from pipeline import config as _config  # noqa: F401
+from pipeline.cache import atomic_write_json, atomic_write_text
+from pipeline.runner import PRIOR_METHOD, Runner, _perceptual
+from stages import render_observations
+from stages.datasets.meshing import load_mesh
+from stages.decode import logits_to_mesh
+from stages.guidance.ray_likelihood import RayObservations, ray_nll
+from stages.methods.guided import GuidanceTrace, guided_velocity, ray_energy
+from stages.methods.multiview import single_view
+from stages.methods.run import _view_batch, guidance_settings, observations, sample
+from stages.metrics.scoring import score_object
+
+
+def _median_time(fn, repeats: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def step_costs(runner: Runner, inputs, batch: int, repeats: int) -> dict:
+    """Unguided, guided and floor cost of one sampling step at ``batch`` objects."""
+    cfg, bb = runner.cfg, runner.backbone
+    objs = [inputs[i % len(inputs)] for i in range(batch)]
+    cond = bb.condition(_view_batch(objs, 0, False))
+    interval = tuple(cfg.sampler.cfg_interval)
+    base = single_view(bb, cond, cfg.sampler.cfg_strength, interval)
+    obs = observations(bb, objs)
+    energy = ray_energy(bb.decode_logits, obs, cfg.guidance.lambda_f, cfg.guidance.reduction, cfg.guidance.terms)
+    guided = guided_velocity(base, energy, guidance_settings(cfg.guidance), GuidanceTrace())
+    x = {"shape": torch.stack([o.noise for o in objs])}
+    t = torch.tensor([0.3])
+
+    def unguided_step():
+        with torch.no_grad():
+            base(x, t, 0)
+
+    def guided_step():
+        with torch.no_grad():
+            guided(x, t, 0)
+
+    def floor():
+        xs = x["shape"].detach().requires_grad_(True)
+        v = base({"shape": xs}, t, 0)["shape"]
+        logits = bb.decode_logits(xs + (1 - t) * v)
+        torch.autograd.grad(logits.sum(), xs)
+
+    logits = bb.decode_logits(x["shape"]).detach()
+
+    def energy_only():
+        lg = logits.clone().requires_grad_(True)
+        torch.autograd.grad(ray_nll(lg, obs, cfg.guidance.lambda_f, cfg.guidance.reduction).sum(), lg)
+
+    out = {"unguided_s": _median_time(unguided_step, repeats), "guided_s": _median_time(guided_step, repeats),
+           "floor_s": _median_time(floor, repeats), "energy_s": _median_time(energy_only, repeats)}
+    out["ratio"] = out["guided_s"] / out["unguided_s"]
+    out["overhead_vs_floor"] = out["guided_s"] / out["floor_s"]
+    return out
+
+
+def ray_build(render_entry: Path, resolution: int) -> dict:
+    """Building RayObservations for one object at high observability (5 views, 256 x 256 depth)."""
+    data = render_observations.load(render_entry)
+    from stages.observations import from_views
+
+    rays = from_views(data["depth"], data["cameras"], data["levels"]["high"])
+    seconds = _median_time(lambda: RayObservations.from_points(rays.origins, rays.points, resolution), 3)
+    return {"build_s": seconds, "per_s": 1.0 / seconds, "rays": len(rays)}
+
+
+def score_cost(runner: Runner, render_entries: list[Path], inputs) -> dict:
+    """Scoring time per object (prior samples of the first objects), with its breakdown."""
+    cfg, bb = runner.cfg, runner.backbone
+    latents, _ = sample(bb, OmegaConf.create(PRIOR_METHOD), OmegaConf.merge(cfg.sampler, {"steps": 10}), cfg.guidance, inputs, 0, False)
+    with torch.no_grad():
+        logits = bb.decode_logits(latents).numpy()
+    perceptual = _perceptual(cfg.score.perceptual.net, cfg.score.perceptual.fallback_net)
+    parts: dict[str, list[float]] = {}
+    totals = []
+    for entry, lg in zip(render_entries, logits):
+        data = render_observations.load(entry)
+        start = time.perf_counter()
+        res = score_object(logits_to_mesh(lg), load_mesh(data["gt_path"]), data["novel"]["high"], num_points=cfg.score.num_points,
+                           icp=OmegaConf.to_container(cfg.score.icp), chamfer=OmegaConf.to_container(cfg.score.chamfer),
+                           perceptual=perceptual, figure_cameras=None)
+        totals.append(time.perf_counter() - start)
+        for k, v in res.metrics.items():
+            if k.startswith("time_"):
+                parts.setdefault(k[5:], []).append(v)
+    return {"per_object_s": statistics.mean(totals), "breakdown": {k: statistics.mean(v) for k, v in parts.items()},
+            "perceptual": perceptual.describe()}
+
+
+def method_costs(runner: Runner, inputs, steps: int) -> dict:
+    """Seconds per object of each method for a batch of ``len(inputs)`` objects."""
+    cfg = runner.cfg
+    out = {}
+    for name in ("prior", "spacecontrol", "mv", "ours", "ours_mv"):
+        method = OmegaConf.load(Path(_config.CONF_DIR) / "method" / f"{name}.yaml")
+        sampler = OmegaConf.merge(cfg.sampler, {"steps": steps})
+        start = time.perf_counter()
+        sample(runner.backbone, method, sampler, cfg.guidance, inputs, cfg.backbone.attention_layer, False)
+        out[name] = {"per_object_s": (time.perf_counter() - start) / len(inputs), "steps": steps if name != "spacecontrol" else
+                     int(method.steps) - int(method.start_index)}
+    return out
+
+
+def to_markdown(result: dict) -> str:
+    """The benchmark as Markdown tables."""
+    lines = [f"Machine: {result['machine']}", "", "| batch | unguided s | guided s | floor s | guided/unguided | guided/floor |",
+             "|---|---|---|---|---|---|"]
+    for b, s in result["step"].items():
+        lines.append(f"| {b} | {s['unguided_s']:.4f} | {s['guided_s']:.4f} | {s['floor_s']:.4f} | {s['ratio']:.2f} | {s['overhead_vs_floor']:.2f} |")
+    lines += ["", f"energy share of a guided step: {result['energy_share']:.3f}",
+              f"ray build (5 views 256x256, {result['rays']['rays']} rays): {result['rays']['build_s']:.3f} s",
+              f"score per object: {result['score']['per_object_s']:.2f} s "
+              f"({', '.join(f'{k} {v:.2f}' for k, v in result['score']['breakdown'].items())})",
+              f"per-object batch-30 vs batch-1 step time: {result['batching_gain']:.3f}", "",
+              "| method | s / object | steps |", "|---|---|---|"]
+    lines += [f"| {k} | {v['per_object_s']:.2f} | {v['steps']} |" for k, v in result["methods"].items()]
+    lines += ["", f"peak RSS: {result['peak_rss_mb']:.0f} MB"]
+    return "\n".join(lines) + "\n"
+
+
+@hydra.main(config_path="../conf", config_name="bench", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    """Run every measurement and write the report."""
+    torch.set_num_threads(cfg.threads)
+    runner = Runner(cfg)
+    _, render_entries = runner.render()
+    entries = {o.entry: e for o, e in zip(runner.objects, render_entries)}
+    subset = runner.objects[: cfg.bench.objects]
+    inputs = runner._inputs(entries, subset, multiview=True)
+    result = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
+                         f"{cfg.threads} threads", "step": {}}
+    for b in cfg.bench.batches:
+        result["step"][str(b)] = step_costs(runner, inputs, b, cfg.bench.repeats)
+    big = result["step"][str(max(cfg.bench.batches))]
+    result["energy_share"] = big["energy_s"] / big["guided_s"]
+    one = result["step"][str(min(cfg.bench.batches))]
+    result["batching_gain"] = (big["guided_s"] / max(cfg.bench.batches)) / one["guided_s"]
+    result["rays"] = ray_build(render_entries[0], runner.backbone.grid_resolution)
+    result["score"] = score_cost(runner, render_entries[: cfg.bench.objects], inputs)
+    result["methods"] = method_costs(runner, inputs, cfg.bench.method_steps)
+    result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    out = Path(cfg.paths.outputs) / "bench"
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "bench.json", result)
+    md = to_markdown(result)
+    atomic_write_text(out / "bench.md", md)
+    print(md)
+
+
+if __name__ == "__main__":
+    main()
