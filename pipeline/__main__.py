@@ -6,6 +6,7 @@ short summary with where the run is.
 """
 from __future__ import annotations
 
+import json
 import sys
 import tempfile
 from pathlib import Path
@@ -15,7 +16,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from pipeline import config as _config  # noqa: F401  (registers ${repo_root:})
-from pipeline.summary import aggregate, format_summary, per_object_csv, picture_sheet
+from pipeline.summary import aggregate, format_summary, per_object_csv, picture_sheet, trace_plot
 from pipeline.validate import validate
 
 KNOBS = ("method.name", "backbone.name", "dataset.name", "observability.name", "guidance.lambda_g",
@@ -59,6 +60,11 @@ def _log_outputs(run, cfg: DictConfig, outcome, metrics: dict) -> None:
         sheet = picture_sheet(contact, Path(tmp) / "observations_sheet.png")
         if sheet:
             run.log_artifact(str(sheet), "figures")
+        if "guided_sample" in outcome.keys:
+            entries = [cache.entry_dir("guided_sample", outcome.keys["guided_sample"], e) for e in outcome.entries["objects"]]
+            plot = trace_plot([json.loads((e / "trace.json").read_text()) for e in entries], Path(tmp) / "guidance_trace.png")
+            if plot:
+                run.log_artifact(str(plot), "figures")
 
 
 def _interrupt_on_sigterm(signum, frame) -> None:

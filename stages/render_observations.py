@@ -22,7 +22,7 @@ from stages.rendering.render import render_mesh
 LEVELS = {"low": 1, "medium": 2, "high": 5}
 
 STAGE = Stage(
-    name="render_observations", version=1,
+    name="render_observations", version=2,
     reads=("dataset.name", "dataset.base_seed", "dataset.mesh_resolution", "dataset.extent", "render", "seed"),
     writes=("gt.glb", "views.npz", "selection.json", "contact_sheet.png"),
     doc="Normalised GT mesh, RGB/mask/depth of the selected views, nested selections and novel views.")
@@ -72,7 +72,10 @@ def run(cfg: DictConfig, spec: ObjectSpec, out: Path) -> None:
         selection["novel"][level] = [c.to_dict() for c in novel]
     (out / "selection.json").write_text(json.dumps(selection))
     mesh.export(out / "gt.glb")
-    Image.fromarray(contact_sheet(renders)).save(out / "contact_sheet.png")
+    novel = Camera.from_dict(selection["novel"]["high"][0])
+    sheet = contact_sheet(renders)
+    cloud = point_cloud_view(np.stack([r.depth for r in renders]), views, novel)
+    Image.fromarray(np.concatenate([sheet, _pad_width(cloud, sheet.shape[1])], axis=0)).save(out / "contact_sheet.png")
 
 
 def contact_sheet(renders) -> np.ndarray:
@@ -87,6 +90,29 @@ def contact_sheet(renders) -> np.ndarray:
         norm[valid] = 1 - (depth[valid] - lo) / max(hi - lo, 1e-6)
     rows.append(np.repeat((norm[..., None] * 255).astype(np.uint8), 3, -1))
     return np.concatenate(rows, axis=0)
+
+
+def point_cloud_view(depths: np.ndarray, views: list[Camera], camera: Camera) -> np.ndarray:
+    """The partial point cloud of all rendered views splatted into a novel view (coloured by view)."""
+    from stages.observations import from_views
+
+    image = np.full((camera.height, camera.width, 3), 255, np.uint8)
+    palette = np.array([[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189]], np.uint8)
+    for k in range(len(views)):
+        pts = from_views(depths, views, [k]).points if (depths[k] > 0).any() else np.zeros((0, 3))
+        pc = pts @ camera.world_to_cam[:3, :3].T + camera.world_to_cam[:3, 3]
+        z = np.maximum(pc[:, 2], 1e-6)
+        u = np.floor(camera.K[0, 0] * pc[:, 0] / z + camera.K[0, 2]).astype(int)
+        v = np.floor(camera.K[1, 1] * pc[:, 1] / z + camera.K[1, 2]).astype(int)
+        ok = (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
+        image[v[ok], u[ok]] = palette[k % len(palette)]
+    return image
+
+
+def _pad_width(image: np.ndarray, width: int) -> np.ndarray:
+    out = np.full((image.shape[0], width, 3), 255, np.uint8)
+    out[:, : image.shape[1]] = image[:, :width]
+    return out
 
 
 def load(entry: Path) -> dict:

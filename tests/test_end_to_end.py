@@ -111,3 +111,45 @@ def test_parallel_jobs_share_entries(tmp_path):
     assert len(list((tmp_path / "cache" / "sample_prior").glob("*/*/manifest.json"))) == 2
     runs = _runs(tmp_path, "obsguide")
     assert (runs[runs["tags.obsguide.kind"] == "job"]["status"] == "FINISHED").sum() == 2
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_mlflow_server_serves_parent_and_child_runs(store):
+    """Start `mlflow server` on loopback against the store the Table 2 sweep wrote; query its REST API."""
+    import json
+    import urllib.request
+
+    if not (store / "mlflow.db").exists():
+        pytest.skip("needs the sweep store of test_table2_sweep_and_report")
+    port = _free_port()
+    server = subprocess.Popen([str(Path(sys.executable).parent / "mlflow"), "server", "--backend-store-uri",
+                               f"sqlite:///{store}/mlflow.db", "--host", "127.0.0.1", "--port", str(port)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.time() + 90
+        while time.time() < deadline:
+            try:
+                urllib.request.urlopen(f"{base}/health", timeout=2)
+                break
+            except OSError:
+                time.sleep(0.5)
+        exp = json.load(urllib.request.urlopen(f"{base}/api/2.0/mlflow/experiments/get-by-name?experiment_name=table2", timeout=10))
+        body = json.dumps({"experiment_ids": [exp["experiment"]["experiment_id"]], "max_results": 100}).encode()
+        req = urllib.request.Request(f"{base}/api/2.0/mlflow/runs/search", data=body, headers={"Content-Type": "application/json"})
+        runs = json.load(urllib.request.urlopen(req, timeout=10))["runs"]
+        tags = [{t["key"]: t["value"] for t in r["data"].get("tags", [])} for r in runs]
+        parents = [r["info"]["run_id"] for r, tg in zip(runs, tags) if tg.get("obsguide.kind") == "sweep"]
+        children = [tg for tg in tags if tg.get("obsguide.kind") == "job"]
+        assert len(parents) == 1 and len(children) == 5
+        assert all(tg["mlflow.parentRunId"] == parents[0] for tg in children)
+    finally:
+        server.terminate()
+        server.wait(timeout=30)

@@ -23,3 +23,30 @@ def test_entropy_weights_prefer_the_confident_view_and_respect_the_floor():
 def test_equal_attention_gives_equal_weights():
     attn = torch.rand(2, 1, 8, 10).expand(2, 3, 8, 10)
     assert torch.allclose(entropy_weights(attn, 30.0, 0.001), torch.full((2, 3, 8), 1 / 3))
+
+
+def test_guidance_lowers_energy_and_chamfer_relative_to_the_prior(tmp_path):
+    from pipeline.runner import PRIOR_METHOD, Runner
+    from stages.datasets.meshing import load_mesh
+    from stages.decode import logits_to_mesh
+    from stages.guidance.ray_likelihood import ray_nll
+    from stages.methods.run import observations, sample
+    from stages.metrics.alignment import evaluate_geometry
+    from tests.conftest import compose_config
+
+    cfg = compose_config(["debug=default", f"paths.outputs={tmp_path}", "sampler.steps=25"])
+    runner = Runner(cfg)
+    _, entries = runner.render()
+    inputs = runner._inputs({o.entry: e for o, e in zip(runner.objects, entries)}, runner.objects, multiview=False)
+    bb = runner.backbone
+    results = {}
+    for name, method in (("prior", OmegaConf.create(PRIOR_METHOD)), ("ours", cfg.method)):
+        latents, _ = sample(bb, method, cfg.sampler, cfg.guidance, inputs, 0, progress=False)
+        with torch.no_grad():
+            logits = bb.decode_logits(latents)
+        energy = ray_nll(logits, observations(bb, inputs), cfg.guidance.lambda_f, "per_ray")
+        cds = [evaluate_geometry(logits_to_mesh(lg.numpy()), load_mesh(e / "gt.glb"), num_points=3000, icp={"rotation_starts": 1}).metrics["cd"]
+               for lg, e in zip(logits, entries)]
+        results[name] = (energy, np.mean(cds))
+    assert torch.all(results["ours"][0] < results["prior"][0])
+    assert results["ours"][1] < results["prior"][1]
