@@ -19,6 +19,7 @@ train:
   cond_dropout: 0.1
   pointmap_prob: 0.5
   ema_decay: 0.998
+  vae_from: null           # path of an earlier weights file: reuse its VAE, train only the flow
   vae_max_minutes: 20.0    # wall-clock caps per phase (the step counts normally end first)
   flow_max_minutes: 55.0
 views:

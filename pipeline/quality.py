@@ -23,7 +23,7 @@ from stages import render_observations
 from stages.datasets.meshing import load_mesh, occupancy_grid
 from stages.decode import logits_to_mesh
 from stages.methods.run import sample
-from stages.metrics.alignment import evaluate_geometry
+from stages.metrics.chamfer import evaluate_geometry
 
 
 def vae_iou(runner: Runner, render_entries: list[Path]) -> list[float]:

@@ -5,6 +5,7 @@ Writes the shipped weights and their provenance JSON; logs losses to MLflow.
 from __future__ import annotations
 
 import datetime as dt
+import json
 import time
 from pathlib import Path
 
@@ -15,8 +16,8 @@ from omegaconf import DictConfig, OmegaConf
 
 from stages.backbones.tiny.backbone import DEFAULT_WEIGHTS, save_weights
 from stages.backbones.tiny.model import TinyConfig
-from stages.backbones.tiny.train import (TrainSettings, ViewSettings, build_training_set, encode_all,
-                                          settings_dict, train_flow, train_vae)
+from stages.backbones.tiny.train import (DATA_VERSION, TrainSettings, ViewSettings, build_training_set, encode_all,
+                                          load_vae, settings_dict, train_flow, train_vae)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -42,11 +43,17 @@ def main(cfg: DictConfig) -> None:
     log, run = _logger(cfg)
     ctx = run if run is not None else _Null()
     with ctx:
-        data_path = REPO / "outputs" / "train_data" / f"train_n{settings.n_objects}_v{settings.views_per_object}_m{settings.mesh_resolution}.npz"
+        data_path = (REPO / "outputs" / "train_data" /
+                     f"train_n{settings.n_objects}_v{settings.views_per_object}_m{settings.mesh_resolution}_d{DATA_VERSION}.npz")
         data = build_training_set(settings, model, views, data_path)
         grids = np.unpackbits(data["occ"], axis=1)[:, : model.grid ** 3]
         occ = torch.from_numpy(grids).view(-1, model.grid, model.grid, model.grid).bool()
-        vae, vae_losses = train_vae(occ, settings, model, log, time.time() + settings.vae_max_minutes * 60)
+        if settings.vae_from:
+            vae = load_vae(settings.vae_from, model)
+            vae_losses = json.loads(Path(settings.vae_from).with_suffix(".json").read_text())["final_losses"]
+            vae_losses = {k: v for k, v in vae_losses.items() if k.startswith("vae")}
+        else:
+            vae, vae_losses = train_vae(occ, settings, model, log, time.time() + settings.vae_max_minutes * 60)
         latents = encode_all(vae, occ)
         mean, std = latents.mean(dim=(0, 1)), latents.std(dim=(0, 1)).clamp_min(1e-3)
         normalised = (latents - mean) / std

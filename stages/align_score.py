@@ -43,7 +43,7 @@ def run(cfg: DictConfig, pred_mesh: trimesh.Trimesh | None, logits: np.ndarray, 
     s = cfg.score
     result = score_object(pred_mesh, gt_mesh, novel, num_points=s.num_points, seed=cfg.seed,
                           icp=OmegaConf.to_container(s.icp), chamfer=OmegaConf.to_container(s.chamfer),
-                          perceptual=perceptual, figure_cameras=novel[:4] if s.figures else None)
+                          perceptual=perceptual, figure_cameras=novel[:2] if s.figures else None)
     metrics = dict(result.metrics)
     metrics["iou"] = voxel_iou(logits.astype(np.float32), gt_mesh, cfg.decode.threshold)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1))

@@ -16,11 +16,12 @@ from scipy.spatial import cKDTree
 from skimage import measure
 
 from pipeline.stage import Stage
+from stages.datasets.meshing import outward
 from stages.rendering.cameras import Camera
 from stages.rendering.render import render_depth
 
 STAGE = Stage(
-    name="decode", version=1,
+    name="decode", version=2,
     reads=("decode", "backbone.name", "backbone.weights"),
     needs=("sample", "render_observations"),
     writes=("logits.npy", "pred.glb", "pred.ply"),
@@ -39,7 +40,7 @@ def logits_to_mesh(logits: np.ndarray, threshold: float = 0.0, upsample: int = 1
     padded = np.pad(vol, 1, constant_values=min(float(vol.min()), threshold) - 10.0)
     verts, faces, _, _ = measure.marching_cubes(padded, level=threshold)
     verts = (verts - 1 + 0.5) / R - 0.5
-    return trimesh.Trimesh(verts, faces[:, ::-1], process=True)
+    return outward(trimesh.Trimesh(verts, faces, process=True))
 
 
 def colour_from_views(mesh: trimesh.Trimesh, rgbs: list[np.ndarray], cameras: list[Camera],

@@ -22,7 +22,7 @@ from stages.rendering.render import render_mesh
 LEVELS = {"low": 1, "medium": 2, "high": 5}
 
 STAGE = Stage(
-    name="render_observations", version=2,
+    name="render_observations", version=3,
     reads=("dataset.name", "dataset.base_seed", "dataset.mesh_resolution", "dataset.extent", "render", "seed"),
     writes=("gt.glb", "views.npz", "selection.json", "contact_sheet.png"),
     doc="Normalised GT mesh, RGB/mask/depth of the selected views, nested selections and novel views.")

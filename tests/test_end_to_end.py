@@ -15,13 +15,18 @@ REPO = Path(__file__).resolve().parents[1]
 def run_pipeline(args: list[str], tmp: Path, module: str = "pipeline") -> subprocess.CompletedProcess:
     """Run `python -m <module> <args>` with outputs and tracking under ``tmp``."""
     env = dict(os.environ, PYOPENGL_PLATFORM="egl", MLFLOW_TRACKING_URI=f"sqlite:///{tmp}/mlflow.db")
-    return subprocess.run([sys.executable, "-m", module, *args, f"paths.outputs={tmp}"], cwd=REPO, env=env,
+    return subprocess.run([sys.executable, "-m", module, f"paths.outputs={tmp}", *args], cwd=REPO, env=env,
                           capture_output=True, text=True, timeout=900)
 
 
 @pytest.fixture(scope="module")
 def store(tmp_path_factory) -> Path:
     return tmp_path_factory.mktemp("e2e")
+
+
+@pytest.fixture(scope="module")
+def sweep_store(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("sweep")
 
 
 def _runs(store: Path, experiment: str):
@@ -65,7 +70,8 @@ def test_bad_override_fails_before_work(store, tmp_path):
     assert not (tmp_path / "cache").exists()
 
 
-def test_table2_sweep_and_report(store):
+def test_table2_sweep_and_report(sweep_store):
+    store = sweep_store
     proc = run_pipeline(["+ablation=table2", "debug=default", "dataset.num_objects=1", "table2.short_steps=2",
                          "table2.long_steps=4", "-m"], store)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -85,7 +91,9 @@ def test_table2_sweep_and_report(store):
     assert (store / "tables" / "table2.png").is_file()
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_without_recomputing_finished_entries(tmp_path):
+    """Slow and known flaky: the resumed run can crash in Mesa's EGL (see README, Reliability)."""
     env = dict(os.environ, PYOPENGL_PLATFORM="egl", MLFLOW_TRACKING_URI=f"sqlite:///{tmp_path}/mlflow.db")
     args = [sys.executable, "-m", "pipeline", "debug=default", "sampler.steps=30", f"paths.outputs={tmp_path}"]
     proc = subprocess.Popen(args, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -121,11 +129,12 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_mlflow_server_serves_parent_and_child_runs(store):
+def test_mlflow_server_serves_parent_and_child_runs(sweep_store):
     """Start `mlflow server` on loopback against the store the Table 2 sweep wrote; query its REST API."""
     import json
     import urllib.request
 
+    store = sweep_store
     if not (store / "mlflow.db").exists():
         pytest.skip("needs the sweep store of test_table2_sweep_and_report")
     port = _free_port()

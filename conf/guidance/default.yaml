@@ -1,5 +1,5 @@
 # Ray-consistent guidance: v' = lambda_v v - lambda_g * schedule(t) * grad_{x_t} J(decode(x_t + (1 - t) v)).
-lambda_g: 4.0
+lambda_g: 16.0             # measured on the embedded backbone (README): 16 beats the paper's 4 here
 lambda_f: 2.0              # weight of the free-space term
 lambda_v: 1.0
 schedule: cooldown         # constant | cooldown | posterior | linear_decay | cosine_decay
@@ -12,3 +12,4 @@ terms: both                # both | occupancy | free
 through_network: true      # gradient through the velocity network (paper) or skip its Jacobian
 normalize_grad: false      # rescale the gradient to the velocity's norm
 background_rays: false     # rays that see no surface as free-space evidence
+free_margin: 1.0           # voxels before the surface point not claimed free (0 = the paper's likelihood; README)

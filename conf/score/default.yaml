@@ -4,6 +4,7 @@ icp:
   rotation_starts: 24
   max_correspondence: 0.1
   iterations: 50
+  coarse_points: 1500       # points per cloud for ranking the rotation starts
 chamfer:
   squared: true            # CD uses squared distances (paper)
   reduction: sum           # sum | mean of the two directions (paper leaves it open)

@@ -54,6 +54,13 @@ def normalize_to_canonical(mesh: trimesh.Trimesh, extent: float = 0.9) -> trimes
     return out
 
 
+def outward(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """The mesh with outward-facing triangles (a closed mesh of negative volume is inverted)."""
+    if mesh.is_watertight and mesh.volume < 0:
+        mesh.invert()
+    return mesh
+
+
 def voxel_centers(resolution: int) -> np.ndarray:
     """Centres of a resolution^3 grid in the canonical frame, shape (R, R, R, 3), dims (x, y, z)."""
     c = (np.arange(resolution) + 0.5) / resolution - 0.5

@@ -10,7 +10,7 @@ import trimesh
 from skimage import measure
 
 from stages.datasets.kinds import KINDS
-from stages.datasets.meshing import normalize_to_canonical
+from stages.datasets.meshing import normalize_to_canonical, outward
 from stages.datasets.primitives import Part, union_sdf
 
 EVAL_SEED_BASE = 1_000_000
@@ -64,8 +64,8 @@ def mesh_from_parts(parts: list[Part], resolution: int = 96, extent: float = 0.9
     verts, faces, _, _ = measure.marching_cubes(volume, level=0.0, spacing=(pitch,) * 3)
     verts = verts + np.array([a[0] for a in axes])
     _, nearest = union_sdf(parts, verts)
-    mesh = trimesh.Trimesh(verts, faces[:, ::-1], vertex_colors=_vertex_colors(parts, verts, nearest), process=False)
-    return normalize_to_canonical(mesh, extent)
+    mesh = trimesh.Trimesh(verts, faces, vertex_colors=_vertex_colors(parts, verts, nearest), process=False)
+    return normalize_to_canonical(outward(mesh), extent)
 
 
 def synthetic_object(split: str, index: int, base_seed: int = 0, resolution: int = 96,

@@ -221,6 +221,13 @@ def _background_counts(origins: torch.Tensor, dirs: torch.Tensor,
     return free, used, int((~valid).sum())
 
 
+def _pull_back(origins: torch.Tensor, points: torch.Tensor, distance: float) -> torch.Tensor:
+    """Points moved ``distance`` back towards their origins (not past them)."""
+    seg = points - origins
+    length = seg.norm(dim=-1, keepdim=True)
+    return origins + seg * ((length - distance).clamp_min(0) / length.clamp_min(1e-12))
+
+
 def _chunks(n: int, chunk_size: int) -> range:
     """Start offsets of chunks of at most chunk_size rays."""
     if chunk_size < 1:
@@ -282,7 +289,7 @@ class RayObservations:
     @classmethod
     def from_points(cls, origins: ArrayLike, points: ArrayLike, resolution: int,
                     chunk_size: int = 1_000_000, background_origins: ArrayLike | None = None,
-                    background_dirs: ArrayLike | None = None) -> "RayObservations":
+                    background_dirs: ArrayLike | None = None, free_margin: float = 0.0) -> "RayObservations":
         """Count hits and free-space crossings of the segments origins[i] -> points[i].
 
         origins: (N, 3) camera centres (or one shared (3,) centre), anywhere in space;
@@ -294,7 +301,14 @@ class RayObservations:
         directions, no surface seen) add every voxel their half-line crosses to
         free_counts; those crossing the cube are counted in num_background. Rays are
         processed chunk_size at a time, so memory stays bounded for any N.
+
+        free_margin (in voxel lengths, default 0 = the paper's likelihood) stops the free
+        segment that far before the point, so voxels the ray grazes just in front of the
+        surface (which a coarse grid often marks occupied) are not claimed empty; as in
+        the truncation band of TSDF fusion.
         """
+        if free_margin < 0:
+            raise ValueError(f"free_margin must be >= 0, got {free_margin}")
         if resolution < 1:
             raise ValueError(f"resolution must be >= 1, got {resolution}")
         if (background_origins is None) != (background_dirs is None):
@@ -305,8 +319,11 @@ class RayObservations:
         free = torch.zeros(n_vox, dtype=torch.int64)
         kept = dropped = used_bg = 0
         for start in _chunks(points.shape[0], chunk_size):
-            h, f, k, d = _surface_counts(_pick(origins, start, chunk_size),
-                                         points[start:start + chunk_size], resolution)
+            chunk_origins, chunk_points = _pick(origins, start, chunk_size), points[start:start + chunk_size]
+            h, f, k, d = _surface_counts(chunk_origins, chunk_points, resolution)
+            if free_margin > 0:
+                f = _surface_counts(chunk_origins, _pull_back(chunk_origins, chunk_points, free_margin / resolution),
+                                    resolution)[1]
             hits, free, kept, dropped = hits + h, free + f, kept + k, dropped + d
         if background_dirs is not None:
             bg_origins, bg_dirs = _paired_rays(background_origins, background_dirs,

@@ -64,13 +64,15 @@ def guidance_settings(g: DictConfig) -> GuidanceSettings:
                             through_network=g.through_network, normalize_grad=g.normalize_grad)
 
 
-def observations(backbone: Backbone, objects: list[ObjectInputs], background: bool = False) -> BatchedRayObservations:
+def observations(backbone: Backbone, objects: list[ObjectInputs], background: bool = False,
+                 free_margin: float = 0.0) -> BatchedRayObservations:
     """Per-object ray observations on the backbone's grid (traversed once), batched for one
     gather per step; ``background`` adds the rays that saw no surface as free space."""
     R = backbone.grid_resolution
     obs = [RayObservations.from_points(o.rays.origins, o.rays.points, R,
                                        background_origins=o.rays.background_origins if background else None,
-                                       background_dirs=o.rays.background_dirs if background else None)
+                                       background_dirs=o.rays.background_dirs if background else None,
+                                       free_margin=free_margin)
            for o in objects]
     empty = [i for i, o in enumerate(obs) if o.is_empty]
     if empty:
@@ -91,7 +93,7 @@ def sample(backbone: Backbone, method: DictConfig, sampler: DictConfig, guidance
         velocity = single_view(backbone, conds[0], sampler.cfg_strength, interval)
     trace = GuidanceTrace()
     if method.guided:
-        energy = ray_energy(backbone.decode_logits, observations(backbone, objects, guidance.background_rays),
+        energy = ray_energy(backbone.decode_logits, observations(backbone, objects, guidance.background_rays, guidance.free_margin),
                             guidance.lambda_f, guidance.reduction, guidance.terms)
         velocity = guided_velocity(velocity, energy, guidance_settings(guidance), trace)
     x = torch.stack([o.noise for o in objects]).to(backbone.device)

@@ -33,6 +33,7 @@ class RenderResult:
 
 
 def _renderer(width: int, height: int):
+    """One EGL renderer per image size, kept for the life of the process."""
     import pyrender
 
     key = (width, height)
@@ -45,7 +46,11 @@ def _scene(mesh: trimesh.Trimesh, camera: Camera, background: tuple[float, float
     import pyrender
 
     scene = pyrender.Scene(bg_color=[*background, 1.0], ambient_light=[0.45, 0.45, 0.45])
-    scene.add(pyrender.Mesh.from_trimesh(mesh, smooth=False))
+    rendered = pyrender.Mesh.from_trimesh(mesh, smooth=False)
+    for primitive in rendered.primitives:
+        if primitive.material is not None:
+            primitive.material.doubleSided = True
+    scene.add(rendered)
     K = camera.K
     cam = pyrender.IntrinsicsCamera(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], znear=0.05, zfar=20.0)
     pose = camera.cam_to_world @ _GL_FROM_CV
@@ -56,7 +61,11 @@ def _scene(mesh: trimesh.Trimesh, camera: Camera, background: tuple[float, float
 
 def render_mesh(mesh: trimesh.Trimesh, camera: Camera,
                 background: tuple[float, float, float] = (1.0, 1.0, 1.0)) -> RenderResult:
-    """Render ``mesh`` (vertex or texture colours) from ``camera``; depth is metric z-depth."""
+    """Render ``mesh`` (vertex or texture colours) from ``camera``; depth is metric z-depth.
+
+    Materials are double-sided, so the nearest surface is what is seen whatever the
+    triangles' winding (meshes from the wild are often inconsistent).
+    """
     scene = _scene(mesh, camera, background)
     rgb, depth = _renderer(camera.width, camera.height).render(scene)
     depth = depth.astype(np.float32)

@@ -41,6 +41,20 @@ def test_backprojected_depth_lies_on_the_surface():
     assert len(rays) > 1000
     assert np.mean(dist) < 4e-3
     assert np.allclose(rays.origins[0], cams[0].center)
+    seg = rays.points[::25] - rays.origins[::25]
+    length = np.linalg.norm(seg, axis=1)
+    loc, idx, _ = mesh.ray.intersects_location(rays.origins[::25], seg / length[:, None], multiple_hits=False)
+    first = np.linalg.norm(loc - rays.origins[::25][idx], axis=1)
+    assert np.median(np.abs(length[idx] - first)) < 5e-3, "depth must be of the nearest surface"
+
+
+def test_meshes_face_outwards_and_inverted_meshes_render_the_same():
+    _, mesh = synthetic_object("eval", 2, resolution=40)
+    assert mesh.volume > 0
+    cam = orbit_camera(30, 30, 1.6, 96, 96, 105.0)
+    flipped = mesh.copy()
+    flipped.invert()
+    assert np.allclose(render_mesh(mesh, cam).depth, render_mesh(flipped, cam).depth, atol=1e-4)
 
 
 def test_view_levels_are_nested_and_seeded():

@@ -31,7 +31,7 @@ def test_guidance_lowers_energy_and_chamfer_relative_to_the_prior(tmp_path):
     from stages.decode import logits_to_mesh
     from stages.guidance.ray_likelihood import ray_nll
     from stages.methods.run import observations, sample
-    from stages.metrics.alignment import evaluate_geometry
+    from stages.metrics.chamfer import evaluate_geometry
     from tests.conftest import compose_config
 
     cfg = compose_config(["debug=default", f"paths.outputs={tmp_path}", "sampler.steps=25"])

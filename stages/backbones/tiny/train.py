@@ -54,6 +54,7 @@ class TrainSettings:
     cond_dropout: float = 0.1
     pointmap_prob: float = 0.5
     ema_decay: float = 0.998
+    vae_from: str | None = None
     vae_max_minutes: float = 20.0
     flow_max_minutes: float = 55.0
 
@@ -80,6 +81,18 @@ def _render_training_object(args: tuple) -> dict:
         out["K"].append(small.K.astype(np.float32))
         out["w2c"].append(small.world_to_cam.astype(np.float32))
     return out
+
+
+DATA_VERSION = 2  # bump when the rendering of training views changes (2: outward-facing meshes)
+
+
+def load_vae(path: str | Path, cfg: TinyConfig) -> VAE:
+    """A VAE from an earlier weights file (to retrain only the flow)."""
+    from safetensors.torch import load_file
+
+    vae = VAE(cfg)
+    vae.load_state_dict({k[4:]: v for k, v in load_file(str(path)).items() if k.startswith("vae.")})
+    return vae.eval()
 
 
 def build_training_set(settings: TrainSettings, cfg: TinyConfig, views: ViewSettings, path: Path) -> dict:
