@@ -17,7 +17,7 @@ from skimage import measure
 
 from pipeline.stage import Stage
 from stages.datasets.meshing import outward
-from stages.rendering.cameras import Camera
+from stages.rendering.cameras import Camera, project
 from stages.rendering.render import render_depth
 
 STAGE = Stage(
@@ -50,10 +50,7 @@ def colour_from_views(mesh: trimesh.Trimesh, rgbs: list[np.ndarray], cameras: li
     seen = np.zeros(len(mesh.vertices), bool)
     for rgb, cam in zip(rgbs, cameras):
         depth = render_depth(mesh, cam)
-        pc = mesh.vertices @ cam.world_to_cam[:3, :3].T + cam.world_to_cam[:3, 3]
-        z = np.maximum(pc[:, 2], 1e-6)
-        u = np.floor(cam.K[0, 0] * pc[:, 0] / z + cam.K[0, 2]).astype(int)
-        v = np.floor(cam.K[1, 1] * pc[:, 1] / z + cam.K[1, 2]).astype(int)
+        u, v, z = project(mesh.vertices, cam)
         inside = (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
         ok = np.zeros_like(inside)
         d = depth[v[inside], u[inside]]

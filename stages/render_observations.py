@@ -16,7 +16,7 @@ from PIL import Image
 
 from pipeline.stage import Stage
 from stages.datasets.loaders import ObjectSpec
-from stages.rendering.cameras import Camera, orbit_camera
+from stages.rendering.cameras import Camera, orbit_camera, project
 from stages.rendering.render import render_mesh
 
 LEVELS = {"low": 1, "medium": 2, "high": 5}
@@ -100,10 +100,7 @@ def point_cloud_view(depths: np.ndarray, views: list[Camera], camera: Camera) ->
     palette = np.array([[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189]], np.uint8)
     for k in range(len(views)):
         pts = from_views(depths, views, [k]).points if (depths[k] > 0).any() else np.zeros((0, 3))
-        pc = pts @ camera.world_to_cam[:3, :3].T + camera.world_to_cam[:3, 3]
-        z = np.maximum(pc[:, 2], 1e-6)
-        u = np.floor(camera.K[0, 0] * pc[:, 0] / z + camera.K[0, 2]).astype(int)
-        v = np.floor(camera.K[1, 1] * pc[:, 1] / z + camera.K[1, 2]).astype(int)
+        u, v, _ = project(pts, camera)
         ok = (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
         image[v[ok], u[ok]] = palette[k % len(palette)]
     return image

@@ -111,6 +111,15 @@ def angle_between_deg(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
 
 
+def project(points: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Integer pixel columns, rows and camera z-depth of canonical points (no bounds check)."""
+    pc = points @ camera.world_to_cam[:3, :3].T + camera.world_to_cam[:3, 3]
+    z = np.maximum(pc[:, 2], 1e-6)
+    u = np.floor(camera.K[0, 0] * pc[:, 0] / z + camera.K[0, 2]).astype(int)
+    v = np.floor(camera.K[1, 1] * pc[:, 1] / z + camera.K[1, 2]).astype(int)
+    return u, v, z
+
+
 def backproject(depth: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
     """Canonical-frame points of pixels with depth > 0 (metric z-depth) and their pixel indices.
 
