@@ -3,6 +3,7 @@
 defaults:
   - dataset: synthetic30
   - observability: high
+  - observations: rendered
   - backbone: tiny
   - method: ours
   - sampler: default

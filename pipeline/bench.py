@@ -92,7 +92,8 @@ def ray_build(render_entry: Path, resolution: int) -> dict:
 
 
 def score_cost(runner: Runner, render_entries: list[Path], inputs) -> dict:
-    """Scoring time per object (prior samples of the first objects), with its breakdown."""
+    """Scoring time per object (prior samples of the first objects), with its breakdown; the GT's
+    novel views come from the render stage, as in the pipeline."""
     cfg, bb = runner.cfg, runner.backbone
     latents, _ = sample(bb, OmegaConf.create(PRIOR_METHOD), OmegaConf.merge(cfg.sampler, {"steps": 10}), cfg.guidance, inputs, 0, False)
     with torch.no_grad():
@@ -105,7 +106,7 @@ def score_cost(runner: Runner, render_entries: list[Path], inputs) -> dict:
         start = time.perf_counter()
         res = score_object(logits_to_mesh(lg), load_mesh(data["gt_path"]), data["novel"]["high"], num_points=cfg.score.num_points,
                            icp=OmegaConf.to_container(cfg.score.icp), chamfer=OmegaConf.to_container(cfg.score.chamfer),
-                           perceptual=perceptual, figure_cameras=None)
+                           perceptual=perceptual, figure_cameras=None, gt_views=data["novel_gt"]["high"])
         totals.append(time.perf_counter() - start)
         for k, v in res.metrics.items():
             if k.startswith("time_"):

@@ -11,17 +11,17 @@ from typing import Callable
 import numpy as np
 import torch
 import trimesh
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 from tqdm import tqdm
 
 from pipeline.cache import Cache, stage_key
 from pipeline.stage import Stage
 from stages import align_score, decode, guided_sample, render_observations, sample_prior
-from stages.backbones.registry import load_backbone
+from stages.backbones.registry import load_backbone, weights_fingerprint
 from stages.datasets.loaders import ObjectSpec, load_dataset
 from stages.datasets.meshing import load_mesh
 from stages.methods.run import ObjectInputs, object_noise, sample
-from stages.observations import from_views
+from stages.observations import files_digest, from_views, load_user_observation, observation_file
 
 PRIOR_METHOD = {"name": "prior", "guided": False, "pointmap": False, "multiview": False, "init": "noise"}
 
@@ -48,6 +48,20 @@ class Runner:
                                                       d.extent, list(d.objects) if d.objects else None)
         self._backbone = None
         self.computed: dict[str, int] = {}
+        with open_dict(cfg):
+            cfg.backbone.fingerprint = weights_fingerprint(cfg.backbone)
+        self.observation_files = self._observation_files()
+
+    def _observation_files(self) -> dict[str, Path]:
+        """With observations=files: every object's file, found (and hashed into the config,
+        for the cache key) before any work; empty for rendered observations."""
+        obs = self.cfg.observations
+        if obs.source != "files":
+            return {}
+        files = {o.object_id: observation_file(obs.root, o.object_id) for o in self.objects}
+        with open_dict(self.cfg):
+            self.cfg.observations.content_sha256 = files_digest([files[o.object_id] for o in self.objects])
+        return files
 
     @property
     def backbone(self):
@@ -86,8 +100,11 @@ class Runner:
             idx = data["levels"][level] if level in data["levels"] else list(range(self.cfg.observability.num_views))
             idx = idx[: self.cfg.observability.num_views]
             seed = _object_seed(self.cfg.seed, spec.object_id)
-            rays = from_views(data["depth"], data["cameras"], idx, r.depth_noise, r.pixel_stride, seed,
-                              background=bool(self.cfg.guidance.background_rays))
+            if self.observation_files:
+                rays = load_user_observation(self.observation_files[spec.object_id])
+            else:
+                rays = from_views(data["depth"], data["cameras"], idx, r.depth_noise, r.pixel_stride, seed,
+                                  background=bool(self.cfg.guidance.background_rays))
             views = idx if multiview else idx[:1]
             out.append(ObjectInputs(rgb=data["rgb"][views], mask=data["mask"][views], depth=data["depth"][views],
                                     cameras=[data["cameras"][i] for i in views], rays=rays,
@@ -137,8 +154,9 @@ class Runner:
                 d = by_entry[spec.entry]
                 data = render_observations.load(render_entries[spec.entry])
                 with self.cache.writer(stage, key, spec.entry) as tmp:
+                    level = self.cfg.observability.name
                     align_score.run(self.cfg, decode.load_mesh(d), np.load(d / "logits.npy"), load_mesh(data["gt_path"]),
-                                    data["novel"][self.cfg.observability.name], perceptual, tmp)
+                                    data["novel"][level], perceptual, tmp, gt_views=data["novel_gt"][level])
 
         entries = self._ensure(stage, key, compute)
         rows = [{"object": o.object_id, **json.loads((e / "metrics.json").read_text())} for o, e in zip(self.objects, entries)]

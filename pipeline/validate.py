@@ -48,6 +48,8 @@ def validate(cfg: DictConfig) -> None:
     _require(0 <= lo <= hi <= 1, "sampler.cfg_interval", [lo, hi], "must be [lo, hi] with 0 <= lo <= hi <= 1")
     _require(cfg.observability.num_views <= cfg.render.max_views, "observability.num_views",
              cfg.observability.num_views, f"exceeds render.max_views={cfg.render.max_views}")
+    sources = ("rendered", "files")
+    _require(cfg.observations.source in sources, "observations.source", cfg.observations.source, f"must be one of {sources}")
     m = cfg.method
     _require(m.init in METHOD_INITS, "method.init", m.init, f"must be one of {METHOD_INITS}")
     if m.init == "latent":

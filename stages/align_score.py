@@ -36,14 +36,15 @@ def voxel_iou(logits: np.ndarray, gt_mesh: trimesh.Trimesh, threshold: float) ->
 
 
 def run(cfg: DictConfig, pred_mesh: trimesh.Trimesh | None, logits: np.ndarray, gt_mesh: trimesh.Trimesh,
-        novel: list[Camera], perceptual, out: Path) -> dict:
-    """Score one object into ``out``; returns its metrics."""
+        novel: list[Camera], perceptual, out: Path, gt_views: np.ndarray | None = None) -> dict:
+    """Score one object into ``out``; returns its metrics. ``gt_views``: the GT already
+    rendered from ``novel`` (the render stage stores them), so only the prediction is rendered."""
     from stages.metrics.scoring import score_object
 
     s = cfg.score
     result = score_object(pred_mesh, gt_mesh, novel, num_points=s.num_points, seed=cfg.seed,
                           icp=OmegaConf.to_container(s.icp), chamfer=OmegaConf.to_container(s.chamfer),
-                          perceptual=perceptual, figure_cameras=novel[:2] if s.figures else None)
+                          perceptual=perceptual, figure_cameras=novel[:2] if s.figures else None, gt_views=gt_views)
     metrics = dict(result.metrics)
     metrics["iou"] = voxel_iou(logits.astype(np.float32), gt_mesh, cfg.decode.threshold)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1))

@@ -2,7 +2,8 @@
 
 Declared reads depend on the method, so a baseline's key never contains guidance
 settings (a lambda sweep does not re-run MV-SAM3D) and single-view methods that ignore
-the observation do not depend on the observability level.
+the observation do not depend on the observability level. Methods that use the rays
+depend on the user's observation files (their content hash) when they are the source.
 """
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from omegaconf import DictConfig
 
 from pipeline.stage import Stage
 
-BASE_READS = ("method", "backbone.name", "backbone.weights", "backbone.grid_resolution",
+BASE_READS = ("method", "backbone.name", "backbone.fingerprint", "backbone.grid_resolution",
               "sampler.rescale_t", "sampler.cfg_strength", "sampler.cfg_interval", "seed")
 
 
@@ -22,6 +23,8 @@ def stage_for(cfg: DictConfig) -> Stage:
         reads.append("sampler.steps")
     if m.guided or m.multiview or m.init == "latent":
         reads.append("observability.num_views")
+    if (m.guided or m.init == "latent") and cfg.observations.source == "files":
+        reads += ["observations.source", "observations.content_sha256"]
     if m.guided:
         reads.append("guidance")
     if m.multiview:

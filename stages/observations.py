@@ -5,6 +5,7 @@ own as a point cloud with origins or as depth maps with cameras (a small JSON, s
 """
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -77,24 +78,48 @@ def clean(origins: np.ndarray, points: np.ndarray) -> RaySet:
     ok = np.isfinite(origins).all(axis=1) & np.isfinite(points).all(axis=1)
     if not ok.any():
         raise ValueError(f"observation has no finite points ({len(points)} given, all NaN/inf)")
+    if ok.all():
+        return RaySet(origins, points, 0)
     return RaySet(origins[ok], points[ok], int((~ok).sum()))
 
 
 def load_user_observation(path: str | Path) -> RaySet:
-    """A user's observation file.
+    """A user's observation file, checked before any sampling.
 
     ``.npz`` with ``points`` (N,3) and either ``origins`` (N,3) or ``origin`` (3,); or a
     ``.json`` listing views {"depth": "<file.npy>", "K": 3x3, "cam_to_world": 4x4} (OpenCV
-    camera axes, metric z-depth, 0 = no hit), paths relative to the JSON file.
+    camera axes, metric z-depth, 0 = no hit), paths relative to the JSON file. Rays with
+    non-finite coordinates are dropped and counted (``dropped_nonfinite``); a file without
+    any point inside the canonical cube [-0.5, 0.5]^3 raises, naming the file. Memory is
+    linear in N (float64 points and origins, about 50 B a point with one shared origin);
+    the ray traversal itself runs in bounded chunks.
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"observation file not found: {path}")
+    try:
+        rays = _read_observation(path)
+    except (KeyError, ValueError, OSError) as err:
+        raise ValueError(f"observation file {path}: {err}") from err
+    if not inside_cube(rays.points).any():
+        raise ValueError(f"observation file {path}: none of its {len(rays)} points lies inside the canonical "
+                         "cube [-0.5, 0.5]^3 (is it in the object's canonical frame?)")
+    return rays
+
+
+def _read_observation(path: Path) -> RaySet:
     if path.suffix == ".npz":
         with np.load(path) as data:
-            points = data["points"]
-            origins = data["origins"] if "origins" in data else np.broadcast_to(data["origin"], points.shape)
+            points = np.asarray(data["points"], np.float64)
+            if points.ndim != 2 or points.shape[1] != 3:
+                raise ValueError(f"points must be (N, 3), got {points.shape}")
+            if "origins" in data:
+                origins = data["origins"]
+            else:
+                origins = np.broadcast_to(np.asarray(data["origin"], np.float64).reshape(3), points.shape)
         return clean(origins, points)
+    if path.suffix != ".json":
+        raise ValueError("expected a .npz point file or a .json list of depth views")
     spec = json.loads(path.read_text())
     depths, cams = [], []
     for view in spec["views"]:
@@ -103,6 +128,36 @@ def load_user_observation(path: str | Path) -> RaySet:
                                       "width": depth.shape[1], "height": depth.shape[0]}))
         depths.append(depth)
     return from_views(np.stack(depths), cams, list(range(len(cams))))
+
+
+def inside_cube(points: np.ndarray) -> np.ndarray:
+    """Whether each point lies in the canonical cube [-0.5, 0.5]^3."""
+    return (np.abs(points) <= 0.5).all(axis=1)
+
+
+def observation_file(root: str | Path, object_id: str) -> Path:
+    """The user's observation file of one object: <root>/<object_id>.npz or .json."""
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"observations.root={str(root)!r} is not a folder")
+    found = [root / f"{object_id}{ext}" for ext in (".npz", ".json") if (root / f"{object_id}{ext}").is_file()]
+    if not found:
+        raise FileNotFoundError(f"no observation file for object {object_id!r} in {root} "
+                                f"(expected {object_id}.npz or {object_id}.json)")
+    return found[0]
+
+
+def files_digest(paths: list[Path]) -> str:
+    """sha256 over the contents of the given observation files (and the depth maps a JSON
+    names), so a cache key changes exactly when what the files say changes."""
+    digest = hashlib.sha256()
+    for path in paths:
+        digest.update(path.name.encode())
+        digest.update(path.read_bytes())
+        if path.suffix == ".json":
+            for view in json.loads(path.read_text()).get("views", []):
+                digest.update((path.parent / view["depth"]).read_bytes())
+    return digest.hexdigest()
 
 
 def voxelize_points(points: np.ndarray, resolution: int) -> np.ndarray:

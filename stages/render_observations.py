@@ -22,10 +22,11 @@ from stages.rendering.render import render_mesh
 LEVELS = {"low": 1, "medium": 2, "high": 5}
 
 STAGE = Stage(
-    name="render_observations", version=3,
+    name="render_observations", version=4,
     reads=("dataset.name", "dataset.base_seed", "dataset.mesh_resolution", "dataset.extent", "render", "seed"),
-    writes=("gt.glb", "views.npz", "selection.json", "contact_sheet.png"),
-    doc="Normalised GT mesh, RGB/mask/depth of the selected views, nested selections and novel views.")
+    writes=("gt.glb", "views.npz", "selection.json", "novel_gt.npz", "contact_sheet.png"),
+    doc="Normalised GT mesh, RGB/mask/depth of the selected views, nested selections and novel views "
+        "(cameras and the GT rendered from them, so scoring renders only the prediction).")
 
 
 def object_rng(seed: int, object_id: str, salt: str) -> np.random.Generator:
@@ -53,6 +54,8 @@ def select_views(pool: list[Camera], count: int, rng: np.random.Generator) -> li
 
 def run(cfg: DictConfig, spec: ObjectSpec, out: Path) -> None:
     """Render one object into ``out`` (a temporary entry folder)."""
+    from stages.datasets.meshing import load_mesh
+    from stages.metrics.heatmaps import render_views
     from stages.metrics.novel_views import select_novel_views
 
     mesh = spec.load()
@@ -72,6 +75,9 @@ def run(cfg: DictConfig, spec: ObjectSpec, out: Path) -> None:
         selection["novel"][level] = [c.to_dict() for c in novel]
     (out / "selection.json").write_text(json.dumps(selection))
     mesh.export(out / "gt.glb")
+    gt = load_mesh(out / "gt.glb")
+    np.savez_compressed(out / "novel_gt.npz", **{level: render_views(gt, [Camera.from_dict(c) for c in cams])
+                                                 for level, cams in selection["novel"].items()})
     novel = Camera.from_dict(selection["novel"]["high"][0])
     sheet = contact_sheet(renders)
     cloud = point_cloud_view(np.stack([r.depth for r in renders]), views, novel)
@@ -120,5 +126,7 @@ def load(entry: Path) -> dict:
     arrays["cameras"] = [Camera.from_dict(c) for c in sel["cameras"]]
     arrays["levels"] = sel["levels"]
     arrays["novel"] = {k: [Camera.from_dict(c) for c in v] for k, v in sel["novel"].items()}
+    with np.load(entry / "novel_gt.npz") as novel_gt:
+        arrays["novel_gt"] = {k: novel_gt[k] for k in novel_gt.files}
     arrays["gt_path"] = entry / "gt.glb"
     return arrays

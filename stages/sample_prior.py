@@ -9,7 +9,7 @@ from pipeline.stage import Stage
 
 STAGE = Stage(
     name="sample_prior", version=1,
-    reads=("backbone.name", "backbone.weights", "backbone.grid_resolution", "sampler.steps",
+    reads=("backbone.name", "backbone.fingerprint", "backbone.grid_resolution", "sampler.steps",
            "sampler.rescale_t", "sampler.cfg_strength", "sampler.cfg_interval", "seed"),
     needs=("render_observations",),
     writes=("latent.npy", "trace.json", "views_used.json"),

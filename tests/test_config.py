@@ -10,7 +10,7 @@ from pipeline.config import CONF_DIR
 from pipeline.validate import ConfigError, validate
 from tests.conftest import compose_config
 
-GROUPS = ["dataset", "observability", "backbone", "method", "sampler", "guidance", "render", "decode", "score",
+GROUPS = ["dataset", "observations", "observability", "backbone", "method", "sampler", "guidance", "render", "decode", "score",
           "tracking", "debug"]
 
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -91,25 +92,34 @@ def test_table2_sweep_and_report(sweep_store):
     assert (store / "tables" / "table2.png").is_file()
 
 
-@pytest.mark.slow
-def test_killed_run_resumes_without_recomputing_finished_entries(tmp_path):
-    """Slow and known flaky: the resumed run can crash in Mesa's EGL (see README, Reliability)."""
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL], ids=["sigint", "sigkill"])
+def test_interrupted_sweep_resumes_without_recomputing_finished_entries(tmp_path, sig):
+    """Kill a 2-job multirun once the first job's samples exist, run the same command again:
+    it finishes, reuses every complete entry, and no run is left RUNNING."""
     env = dict(os.environ, PYOPENGL_PLATFORM="egl", MLFLOW_TRACKING_URI=f"sqlite:///{tmp_path}/mlflow.db")
-    args = [sys.executable, "-m", "pipeline", "debug=default", "sampler.steps=30", f"paths.outputs={tmp_path}"]
-    proc = subprocess.Popen(args, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    render_dir = tmp_path / "cache" / "render_observations"
+    sweep = ["debug=default", "sampler.steps=30", "guidance.lambda_g=1,2", "-m"]
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline", f"paths.outputs={tmp_path}", *sweep], cwd=REPO, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    sampled = tmp_path / "cache" / "guided_sample"
     deadline = time.time() + 300
-    while time.time() < deadline and len(list(render_dir.glob("*/*/manifest.json"))) < 2:
-        time.sleep(0.5)
-    proc.kill()
-    proc.wait()
-    assert len(list(render_dir.glob("*/*/manifest.json"))) == 2
-    done = run_pipeline(["debug=default", "sampler.steps=30"], tmp_path)
+    while time.time() < deadline and len(list(sampled.glob("*/*/manifest.json"))) < 2 and proc.poll() is None:
+        time.sleep(0.2)
+    proc.send_signal(sig)
+    assert proc.wait(timeout=120) != 0
+    complete = {p.parent for p in tmp_path.glob("cache/*/*/*/manifest.json")}
+    before = set(_runs(tmp_path, "obsguide")["run_id"])
+    done = run_pipeline(sweep, tmp_path)
     assert done.returncode == 0, done.stderr[-3000:]
     runs = _runs(tmp_path, "obsguide")
-    finished = runs[runs["status"] == "FINISHED"]
-    assert len(finished) == 1 and finished.iloc[0]["metrics.computed.render_observations"] == 0
+    resumed = runs[~runs["run_id"].isin(before) & (runs["tags.obsguide.kind"] == "job")]
+    assert sorted(resumed["params.guidance.lambda_g"].astype(float)) == [1.0, 2.0]
+    assert (resumed["status"] == "FINISHED").all()
+    assert (resumed["metrics.computed.render_observations"] == 0).all()
+    sampled_before = sum(1 for p in complete if p.parent.parent.name == "guided_sample")
+    assert resumed["metrics.computed.guided_sample"].sum() == 4 - sampled_before
     assert set(runs["status"]) <= {"FINISHED", "KILLED"}
+    assert all((p / "manifest.json").is_file() for p in complete)
+    assert not list(tmp_path.glob("cache/*/*/.tmp-*"))
 
 
 @pytest.mark.slow

@@ -5,3 +5,4 @@ device: cpu
 batch_size: 30         # objects sampled together
 grid_resolution: 32
 attention_layer: 2     # cross-attention layer read by the MV-SAM3D entropy weighting
+fingerprint: null       # filled in by the runner from the weights (file content hash): what the cache keys read, never the path

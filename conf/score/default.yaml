@@ -5,6 +5,7 @@ icp:
   max_correspondence: 0.1
   iterations: 50
   coarse_points: 1500       # points per cloud for ranking the rotation starts
+  refine_points: 8000       # points per cloud for the final refinement (CD and SD still use all num_points)
 chamfer:
   squared: true            # CD uses squared distances (paper)
   reduction: sum           # sum | mean of the two directions (paper leaves it open)

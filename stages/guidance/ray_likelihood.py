@@ -191,9 +191,12 @@ def _voxel_frame(origins: torch.Tensor, ends: torch.Tensor,
     return u0, ((ends + 0.5) * resolution).T - u0
 
 
-def _surface_counts(origins: torch.Tensor, points: torch.Tensor,
-                    resolution: int) -> tuple[torch.Tensor, torch.Tensor, int, int]:
-    """Hit and free counts of one chunk of surface rays, plus (kept, dropped) numbers."""
+def _surface_counts(origins: torch.Tensor, points: torch.Tensor, resolution: int,
+                    free_margin: float = 0.0) -> tuple[torch.Tensor, torch.Tensor, int, int]:
+    """Hit and free counts of one chunk of surface rays, plus (kept, dropped) numbers.
+
+    With free_margin > 0 (voxel lengths) the free segment ends that far before the point.
+    """
     origins = origins.expand_as(points)
     finite = torch.isfinite(origins).all(dim=1) & torch.isfinite(points).all(dim=1)
     valid = finite & (points.abs() <= 0.5).all(dim=1)
@@ -201,7 +204,9 @@ def _surface_counts(origins: torch.Tensor, points: torch.Tensor,
     if n_dropped:
         origins, points = origins[valid], points[valid]
     surface = _hit_voxels(points, resolution)
-    free, _ = _traverse(*_voxel_frame(origins, points, resolution), 1.0, surface, resolution)
+    ends = _pull_back(origins, points, free_margin / resolution) if free_margin > 0 else points
+    last = torch.where((ends.abs() <= 0.5).all(dim=1), _hit_voxels(ends, resolution), -1)
+    free, _ = _traverse(*_voxel_frame(origins, ends, resolution), 1.0, last, resolution)
     return torch.bincount(surface, minlength=resolution**3), free, n_valid, n_dropped
 
 
@@ -320,10 +325,7 @@ class RayObservations:
         kept = dropped = used_bg = 0
         for start in _chunks(points.shape[0], chunk_size):
             chunk_origins, chunk_points = _pick(origins, start, chunk_size), points[start:start + chunk_size]
-            h, f, k, d = _surface_counts(chunk_origins, chunk_points, resolution)
-            if free_margin > 0:
-                f = _surface_counts(chunk_origins, _pull_back(chunk_origins, chunk_points, free_margin / resolution),
-                                    resolution)[1]
+            h, f, k, d = _surface_counts(chunk_origins, chunk_points, resolution, free_margin)
             hits, free, kept, dropped = hits + h, free + f, kept + k, dropped + d
         if background_dirs is not None:
             bg_origins, bg_dirs = _paired_rays(background_origins, background_dirs,

@@ -1,26 +1,28 @@
 """Headless rasterisation of meshes (pyrender over EGL): RGB, mask and metric z-depth.
 
-One renderer per image size is kept alive per process, because creating an EGL context
-costs far more than a frame (~4 ms at 256 x 256).
+Rendering runs in one long-lived worker process per calling process, a fresh
+interpreter, so its EGL context is created in a process that never loaded torch: Mesa's EGL was seen to segfault when its first context was created late in a
+torch-heavy process. A worker that dies is restarted once and the frame retried; a
+second death raises a clear error. Inside the worker one renderer per image size is kept
+alive, because creating an EGL context costs far more than a frame (~4 ms at 256 x 256).
 """
 from __future__ import annotations
 
+import atexit
 import os
+import pickle
+import subprocess
+import sys
+import threading
 from dataclasses import dataclass
-
-os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+from pathlib import Path
 
 import numpy as np
-
-if not hasattr(np, "infty"):  # pyrender 0.1.45 still uses the alias numpy 2 removed
-    np.infty = np.inf
-
 import trimesh
 
 from stages.rendering.cameras import Camera
 
 _GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
-_RENDERERS: dict[tuple[int, int], object] = {}
 
 
 @dataclass
@@ -32,14 +34,8 @@ class RenderResult:
     depth: np.ndarray
 
 
-def _renderer(width: int, height: int):
-    """One EGL renderer per image size, kept for the life of the process."""
-    import pyrender
-
-    key = (width, height)
-    if key not in _RENDERERS:
-        _RENDERERS[key] = pyrender.OffscreenRenderer(width, height)
-    return _RENDERERS[key]
+class RenderWorkerError(RuntimeError):
+    """The rendering worker died twice on the same frame."""
 
 
 def _scene(mesh: trimesh.Trimesh, camera: Camera, background: tuple[float, float, float]):
@@ -59,6 +55,89 @@ def _scene(mesh: trimesh.Trimesh, camera: Camera, background: tuple[float, float
     return scene
 
 
+def _worker_main() -> None:
+    """Worker loop over pickled frames on stdin/stdout: (mesh, camera, background, depth_only)
+    in, (rgb, depth) out. Anything the libraries print goes to stderr, not the protocol."""
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    if not hasattr(np, "infty"):  # pyrender 0.1.45 still uses the alias numpy 2 removed
+        np.infty = np.inf
+    import pyrender
+
+    reply = os.fdopen(os.dup(1), "wb")
+    os.dup2(2, 1)
+    requests = sys.stdin.buffer
+    renderers: dict[tuple[int, int], object] = {}
+    while True:
+        try:
+            mesh, camera, background, depth_only = pickle.load(requests)
+        except EOFError:
+            return
+        key = (camera.width, camera.height)
+        if key not in renderers:
+            renderers[key] = pyrender.OffscreenRenderer(*key)
+        scene = _scene(mesh, camera, background)
+        if depth_only:
+            rgb, depth = None, renderers[key].render(scene, flags=pyrender.RenderFlags.DEPTH_ONLY)
+        else:
+            rgb, depth = renderers[key].render(scene)
+            rgb = np.ascontiguousarray(rgb[..., :3])
+        pickle.dump((rgb, depth.astype(np.float32)), reply, protocol=pickle.HIGHEST_PROTOCOL)
+        reply.flush()
+
+
+class _Worker:
+    """The calling process's rendering worker (started on first use, restarted if it dies).
+
+    A separate interpreter (``python -m stages.rendering.render``), not a multiprocessing
+    child, so it neither inherits the caller's state nor re-imports the caller's script.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._proc: subprocess.Popen | None = None
+        self._owner: int | None = None
+
+    def _start(self) -> None:
+        root = str(Path(__file__).resolve().parents[2])
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
+        self._proc = subprocess.Popen([sys.executable, "-m", "stages.rendering.render"], stdin=subprocess.PIPE,
+                                      stdout=subprocess.PIPE, cwd=root, env=env)
+        self._owner = os.getpid()
+
+    def stop(self) -> None:
+        """Close the pipes and wait for the worker (called at exit)."""
+        if self._proc is not None and self._owner == os.getpid():
+            self._proc.stdin.close()
+            try:
+                self._proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+        self._proc = None
+
+    def request(self, payload: tuple) -> tuple:
+        """Send one frame request; on a dead worker restart it and retry once."""
+        with self._lock:
+            for attempt in range(2):
+                if self._proc is None or self._owner != os.getpid() or self._proc.poll() is not None:
+                    self._start()
+                try:
+                    pickle.dump(payload, self._proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
+                    self._proc.stdin.flush()
+                    return pickle.load(self._proc.stdout)
+                except (EOFError, BrokenPipeError, ConnectionResetError, pickle.UnpicklingError):
+                    code = self._proc.wait()
+                    self._proc = None
+                    if attempt:
+                        raise RenderWorkerError(f"the rendering worker died twice (exit code {code}); "
+                                                "check that EGL works: PYOPENGL_PLATFORM=egl python -c "
+                                                "'import pyrender; pyrender.OffscreenRenderer(8, 8)'") from None
+        raise AssertionError("unreachable")
+
+
+_WORKER = _Worker()
+atexit.register(_WORKER.stop)
+
+
 def render_mesh(mesh: trimesh.Trimesh, camera: Camera,
                 background: tuple[float, float, float] = (1.0, 1.0, 1.0)) -> RenderResult:
     """Render ``mesh`` (vertex or texture colours) from ``camera``; depth is metric z-depth.
@@ -66,16 +145,14 @@ def render_mesh(mesh: trimesh.Trimesh, camera: Camera,
     Materials are double-sided, so the nearest surface is what is seen whatever the
     triangles' winding (meshes from the wild are often inconsistent).
     """
-    scene = _scene(mesh, camera, background)
-    rgb, depth = _renderer(camera.width, camera.height).render(scene)
-    depth = depth.astype(np.float32)
-    return RenderResult(rgb=np.ascontiguousarray(rgb[..., :3]), mask=depth > 0, depth=depth)
+    rgb, depth = _WORKER.request((mesh, camera, tuple(background), False))
+    return RenderResult(rgb=rgb, mask=depth > 0, depth=depth)
 
 
 def render_depth(mesh: trimesh.Trimesh, camera: Camera) -> np.ndarray:
     """Depth only (about twice as fast as a full render)."""
-    import pyrender
+    return _WORKER.request((mesh, camera, (1.0, 1.0, 1.0), True))[1]
 
-    scene = _scene(mesh, camera, (1.0, 1.0, 1.0))
-    depth = _renderer(camera.width, camera.height).render(scene, flags=pyrender.RenderFlags.DEPTH_ONLY)
-    return depth.astype(np.float32)
+
+if __name__ == "__main__":
+    _worker_main()

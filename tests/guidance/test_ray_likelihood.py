@@ -25,8 +25,10 @@ def random_rays(n: int, seed: int, inside_origins: int = 0) -> tuple[np.ndarray,
     return origins, points
 
 
-def brute_force_sets(origin: np.ndarray, point: np.ndarray, resolution: int) -> tuple[int, np.ndarray]:
-    """(flat s_r, flat indices of F_r) by testing the segment against every open voxel box."""
+def brute_force_sets(origin: np.ndarray, point: np.ndarray, resolution: int,
+                     exclude_surface: bool = True) -> tuple[int, np.ndarray]:
+    """(flat s_r, flat indices of F_r) by testing the segment against every open voxel box
+    (F_r then holds every crossed voxel when exclude_surface is False)."""
     ijk = np.stack(np.meshgrid(*[np.arange(resolution)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
     lo = ijk / resolution - 0.5
     hi = lo + 1.0 / resolution
@@ -43,7 +45,7 @@ def brute_force_sets(origin: np.ndarray, point: np.ndarray, resolution: int) -> 
     ijk = np.clip(np.floor((point + 0.5) * resolution), 0, resolution - 1).astype(int)
     surface = (ijk[0] * resolution + ijk[1]) * resolution + ijk[2]
     crossed = np.nonzero(t_exit > t_enter)[0]
-    return surface, crossed[crossed != surface]
+    return surface, crossed[crossed != surface] if exclude_surface else crossed
 
 
 def brute_force_counts(origins: np.ndarray, points: np.ndarray,
@@ -68,6 +70,24 @@ def test_counts_match_brute_force(resolution: int, seed: int) -> None:
     np.testing.assert_array_equal(obs.hit_counts.numpy(), hits)
     np.testing.assert_array_equal(obs.free_counts.numpy(), free)
     assert obs.hit_counts.dtype == torch.float32 and obs.free_counts.dtype == torch.float32
+
+
+def test_free_margin_shortens_only_the_free_segment() -> None:
+    """With a margin of m voxels: hits as without it; free counts are those of the segment
+    ending m / R before the point (brute force), its last voxel not claimed empty."""
+    resolution, margin = 8, 1.0
+    origins, points = random_rays(150, 3)
+    obs = RayObservations.from_points(origins, points, resolution, free_margin=margin)
+    seg = points - origins
+    length = np.linalg.norm(seg, axis=1, keepdims=True)
+    ends = origins + seg * (length - margin / resolution) / length
+    hits, _, _ = brute_force_counts(origins, points, resolution)
+    free = np.zeros(resolution**3)
+    for o, e in zip(origins, ends):
+        free[brute_force_sets(o, e, resolution, exclude_surface=bool((np.abs(e) <= 0.5).all()))[1]] += 1
+    np.testing.assert_array_equal(obs.hit_counts.numpy(), hits)
+    np.testing.assert_array_equal(obs.free_counts.numpy().reshape(-1), free)
+    assert obs.free_counts.sum() < RayObservations.from_points(origins, points, resolution).free_counts.sum()
 
 
 def test_sparse_views_cover_exactly_the_nonzero_voxels() -> None:

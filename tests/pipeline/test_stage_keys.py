@@ -59,3 +59,25 @@ def test_single_view_baselines_ignore_observability_but_guidance_does_not():
 
 def test_integral_floats_share_keys():
     assert keys(["guidance.lambda_g=4"]) == keys(["guidance.lambda_g=4.0"])
+
+
+def test_weights_enter_keys_by_content_not_path(tmp_path):
+    """Retrained weights never reuse old samples; the same weights at another path do."""
+    import shutil
+
+    from pipeline.runner import Runner
+    from stages.backbones.tiny.backbone import DEFAULT_WEIGHTS
+
+    def sampled_keys(weights: str | None) -> tuple[str, str]:
+        cfg = Runner(compose_config(["debug=default", f"paths.outputs={tmp_path}", "tracking.enabled=false",
+                                     f"backbone.weights={weights or 'null'}"]), progress=False).cfg
+        render = stage_key(render_observations.STAGE, cfg, {})
+        return (str(stage_key(sample_prior.STAGE, cfg, {"render_observations": render})),
+                str(stage_key(guided_sample.stage_for(cfg), cfg, {"render_observations": render})))
+
+    copy = tmp_path / "copy.safetensors"
+    shutil.copy(DEFAULT_WEIGHTS, copy)
+    assert sampled_keys(None) == sampled_keys(str(copy))
+    copy.write_bytes(copy.read_bytes()[:-1] + b" ")
+    changed = sampled_keys(str(copy))
+    assert changed[0] != sampled_keys(None)[0] and changed[1] != sampled_keys(None)[1]

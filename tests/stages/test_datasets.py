@@ -1,6 +1,8 @@
 """Benchmark data, loaders and simulated observations."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import trimesh
@@ -138,3 +140,31 @@ def test_non_rigid_camera_pose_is_rejected():
     pose[0, 0] = 2.0
     with pytest.raises(ValueError, match="rigid"):
         check_rigid(pose)
+
+
+def test_ten_million_point_cloud_in_bounded_memory(tmp_path):
+    """A 10M-point user cloud (1,000 NaNs) loads and traverses in a fresh process with a peak
+    RSS under 3 GB: the points cost memory linearly, the traversal runs in 1M-ray chunks."""
+    import subprocess
+    import sys
+
+    script = f"""
+import resource, numpy as np
+from stages.observations import load_user_observation
+from stages.guidance.ray_likelihood import RayObservations
+rng = np.random.default_rng(0)
+p = rng.normal(size=(10_000_000, 3)).astype(np.float32)
+p *= 0.4 / np.linalg.norm(p, axis=1, keepdims=True)
+p[:1000] = np.nan
+np.savez("{tmp_path}/big.npz", points=p, origin=np.array([0.0, -1.6, 0.3]))
+del p
+rays = load_user_observation("{tmp_path}/big.npz")
+obs = RayObservations.from_points(rays.origins, rays.points, 32, free_margin=1.0)
+print(obs.num_rays, rays.dropped_nonfinite, int(obs.hit_counts.sum()), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)
+"""
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600,
+                         cwd=Path(__file__).resolve().parents[2])
+    assert out.returncode == 0, out.stderr[-2000:]
+    rays, dropped, hits, peak_mb = map(int, out.stdout.split())
+    assert (rays, dropped, hits) == (9_999_000, 1000, 9_999_000)
+    assert peak_mb < 3000

@@ -48,9 +48,9 @@ class TrainSettings:
     vae_batch: int = 32
     vae_lr: float = 1e-3
     kl_weight: float = 1e-4
-    flow_steps: int = 2500
+    flow_steps: int = 3600
     flow_batch: int = 48
-    flow_lr: float = 4e-4
+    flow_lr: float = 1e-3
     cond_dropout: float = 0.1
     pointmap_prob: float = 0.5
     ema_decay: float = 0.998
