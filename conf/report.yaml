@@ -2,7 +2,7 @@
 defaults:
   - _self_
 table: table2
-experiment: null         # MLflow experiment to read (default: the table's name; ablations use ablation_<knob>)
+experiment: null         # MLflow experiment to read (default: the table's name; ablations use ablation_<knob>); when given, also the output files' name
 tracking:
   uri: null
 paths:

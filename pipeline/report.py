@@ -232,14 +232,15 @@ def build(table_name: str, uri: str, experiment: str) -> tuple[dict, str]:
     return builder(frame, col), name
 
 
-def write_all(table_name: str, table: dict, perceptual_name: str, out_dir: Path) -> str:
-    """Write md/tex/csv/png; return the Markdown."""
+def write_all(table_name: str, table: dict, perceptual_name: str, out_dir: Path, stem: str | None = None) -> str:
+    """Write <stem>.{md,tex,csv,png} (stem: the table's name unless given); return the Markdown."""
     out_dir.mkdir(parents=True, exist_ok=True)
+    stem = stem or table_name
     md = to_markdown(table_name, table, perceptual_name)
-    atomic_write_text(out_dir / f"{table_name}.md", md)
-    atomic_write_text(out_dir / f"{table_name}.tex", to_latex(table_name, table, perceptual_name))
-    atomic_write_text(out_dir / f"{table_name}.csv", to_csv(table))
-    plot(table, perceptual_name, out_dir / f"{table_name}.png")
+    atomic_write_text(out_dir / f"{stem}.md", md)
+    atomic_write_text(out_dir / f"{stem}.tex", to_latex(table_name, table, perceptual_name))
+    atomic_write_text(out_dir / f"{stem}.csv", to_csv(table))
+    plot(table, perceptual_name, out_dir / f"{stem}.png")
     return md
 
 
@@ -251,9 +252,10 @@ def main(cfg: DictConfig) -> None:
     uri = resolve_tracking_uri(cfg.tracking.uri)
     experiment = cfg.experiment or (cfg.table if cfg.table in ("table1", "table2") else f"ablation_{cfg.table}")
     table, perceptual = build(cfg.table, uri, experiment)
-    md = write_all(cfg.table, table, perceptual, Path(cfg.paths.tables))
+    stem = cfg.experiment or cfg.table
+    md = write_all(cfg.table, table, perceptual, Path(cfg.paths.tables), stem)
     print(md)
-    print(f"written to {cfg.paths.tables}/{cfg.table}.{{md,tex,csv,png}}")
+    print(f"written to {cfg.paths.tables}/{stem}.{{md,tex,csv,png}}")
 
 
 if __name__ == "__main__":

@@ -49,7 +49,7 @@ def test_table2_rows_are_cumulative():
 def test_default_is_the_papers_final_recipe():
     cfg = compose_config()
     assert (cfg.method.name, cfg.dataset.name, cfg.observability.name, cfg.backbone.name) == ("ours", "synthetic30", "high", "tiny")
-    assert (cfg.guidance.lambda_g, cfg.guidance.lambda_f, cfg.sampler.steps, cfg.guidance.schedule) == (16.0, 2.0, 200, "cooldown")
+    assert (cfg.guidance.lambda_g, cfg.guidance.lambda_f, cfg.sampler.steps, cfg.guidance.schedule) == (64.0, 2.0, 200, "cooldown")
 
 
 def test_unknown_key_fails_naming_it():

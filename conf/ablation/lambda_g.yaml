@@ -7,4 +7,4 @@ hydra:
   mode: MULTIRUN
   sweeper:
     params:
-      guidance.lambda_g: 0.5,1,2,4,8,16
+      guidance.lambda_g: 1,4,16,32,64,128

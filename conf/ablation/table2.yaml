@@ -12,6 +12,7 @@ method:
 table2:
   short_steps: 50          # rows 1-3 (the paper's 50)
   long_steps: 200          # rows 4-5 (the paper's 200)
+  free_margin: 0.0         # 0 = the paper's likelihood; 1 = the measured default band (README)
 tracking:
   experiment: table2
   sweep_name: table2

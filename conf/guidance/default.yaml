@@ -1,5 +1,5 @@
 # Ray-consistent guidance: v' = lambda_v v - lambda_g * schedule(t) * grad_{x_t} J(decode(x_t + (1 - t) v)).
-lambda_g: 16.0             # measured on the embedded backbone (README): 16 beats the paper's 4 here
+lambda_g: 64.0             # measured on validation objects with the embedded backbone (README)
 lambda_f: 2.0              # weight of the free-space term
 lambda_v: 1.0
 schedule: cooldown         # constant | cooldown | posterior | linear_decay | cosine_decay

@@ -116,9 +116,11 @@ def icp_align(source_pts: np.ndarray, target_pts: np.ndarray, *, rotation_starts
     Starts are ranked by the mean nearest-neighbour distance of all coarse source points to
     the coarse target after the transform (lower is better; unlike open3d's fitness and
     inlier RMSE it counts every point, so matching a few inliers well cannot win). The best
-    start is refined with ``refine_points`` random points of each cloud (all when fewer;
-    8,000 of the protocol's 30,000 samples change the aligned CD by well under 1% and cost a
-    quarter of the time), ``iterations`` iterations, radius ``max_correspondence``.
+    start is refined with ``refine_points`` random points of each cloud (all when fewer),
+    ``iterations`` iterations, radius ``max_correspondence``. Refining on 8,000 of the
+    protocol's 30,000 samples changed the mean CD of 10 validation objects by 1.4% (prior
+    samples, 21.7 against 22.0) and by under 0.5% (guided samples), at about a quarter of
+    the refinement's cost; the metrics themselves always use every sample.
 
     Returns (T, info); info: start (index of the chosen rotation), fitness and rmse
     (open3d's fitness and inlier RMSE of the refinement), score (the chosen start's ranking
