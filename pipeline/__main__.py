@@ -49,10 +49,16 @@ def _log_outputs(run, cfg: DictConfig, outcome, metrics: dict) -> None:
     run.log_text(OmegaConf.to_yaml(cfg), "config.yaml")
     cache = Cache(cfg.paths.cache)
     score_key = outcome.keys.get("align_score") or outcome.keys.get("align_score_prior")
+    prior_key = outcome.keys.get("align_score_prior")
     with tempfile.TemporaryDirectory() as tmp:
         for name in ("novel_views", "error_figure"):
             paths = [cache.entry_dir("align_score", score_key, e) / f"{name}.png" for e in outcome.entries["objects"]]
             sheet = picture_sheet(paths, Path(tmp) / f"{name}_sheet.png")
+            if sheet:
+                run.log_artifact(str(sheet), "figures")
+        if prior_key and prior_key != score_key:
+            paths = [cache.entry_dir("align_score", prior_key, e) / "novel_views.png" for e in outcome.entries["objects"]]
+            sheet = picture_sheet(paths, Path(tmp) / "prior_novel_views_sheet.png")
             if sheet:
                 run.log_artifact(str(sheet), "figures")
         render_key = outcome.keys["render_observations"]

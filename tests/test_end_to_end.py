@@ -50,6 +50,8 @@ def test_single_run_prints_summary_and_tracks(store):
     artifacts = Path(row["artifact_uri"].replace("file://", ""))
     assert (artifacts / "per_object.csv").is_file() and (artifacts / "config.yaml").is_file()
     assert len((artifacts / "per_object.csv").read_text().strip().splitlines()) == 3
+    assert (artifacts / "figures" / "novel_views_sheet.png").is_file()
+    assert (artifacts / "figures" / "prior_novel_views_sheet.png").is_file()
 
 
 def test_rerun_recomputes_nothing_and_prior_is_free(store):
