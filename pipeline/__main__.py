@@ -73,9 +73,23 @@ def _log_outputs(run, cfg: DictConfig, outcome, metrics: dict) -> None:
                 run.log_artifact(str(plot), "figures")
 
 
-def _interrupt_on_sigterm(signum, frame) -> None:
-    """SIGTERM (schedulers, preemption) ends the job like Ctrl-C: its run is marked KILLED."""
+_INTERRUPTS: list[int] = []
+
+
+def _interrupt(signum, frame) -> None:
+    """SIGINT (Ctrl-C) and SIGTERM (schedulers, preemption) end the job, its run marked KILLED.
+
+    The signal is also recorded, because a library can turn the KeyboardInterrupt into its
+    own error and swallow it (SQLite reports an interrupted query as OperationalError); the
+    job checks the record before it reports success.
+    """
+    _INTERRUPTS.append(signum)
     raise KeyboardInterrupt(f"signal {signum}")
+
+
+def _raise_if_interrupted() -> None:
+    if _INTERRUPTS:
+        raise KeyboardInterrupt(f"signal {_INTERRUPTS[0]} received during the job")
 
 
 def run_job(cfg: DictConfig) -> dict:
@@ -89,7 +103,8 @@ def run_job(cfg: DictConfig) -> dict:
     from pipeline.tracking import JobRun, resolve_tracking_uri
 
     validate(cfg)
-    signal.signal(signal.SIGTERM, _interrupt_on_sigterm)
+    signal.signal(signal.SIGTERM, _interrupt)
+    signal.signal(signal.SIGINT, _interrupt)
     torch.set_num_threads(cfg.threads)
     runner = Runner(cfg)
     name = _job_name()
@@ -101,7 +116,9 @@ def run_job(cfg: DictConfig) -> dict:
         run = JobRun(uri, experiment, name, params=knob_params(cfg), tags={"obsguide.kind": "job"},
                      parent_run_id=parent["run_id"] if parent else None).start()
     try:
+        _raise_if_interrupted()
         outcome = runner.run()
+        _raise_if_interrupted()
         outcome.entries["objects"] = [o.entry for o in runner.objects]
         metrics = aggregate(outcome.rows) | aggregate(outcome.prior_rows, "prior_")
         metrics.update({f"computed.{k}": float(v) for k, v in outcome.computed.items()})
@@ -109,6 +126,7 @@ def run_job(cfg: DictConfig) -> dict:
         if run is not None:
             _log_outputs(run, cfg, outcome, metrics)
             run.set_tags({"obsguide.perceptual_note": note})
+            _raise_if_interrupted()
             run.end("FINISHED")
     except BaseException as exc:
         if run is not None:

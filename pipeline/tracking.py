@@ -84,8 +84,8 @@ def resolve_tracking_uri(configured: str | None = None) -> str:
 
 def _is_lock_error(exc: BaseException) -> bool:
     """Whether an exception is SQLite contention (worth retrying), judged by its text."""
-    text = f"{type(exc).__name__}: {exc}"
-    return "database is locked" in text or "OperationalError" in text
+    text = str(exc).lower()
+    return "database is locked" in text or "database table is locked" in text
 
 
 def call_with_retry(fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
