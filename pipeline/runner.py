@@ -14,7 +14,7 @@ import trimesh
 from omegaconf import DictConfig, OmegaConf, open_dict
 from tqdm import tqdm
 
-from pipeline.cache import Cache, stage_key
+from pipeline.cache import Cache, stage_key, sweep_stale_tmp
 from pipeline.stage import Stage
 from stages import align_score, decode, guided_sample, render_observations, sample_prior
 from stages.backbones.registry import load_backbone, weights_fingerprint
@@ -43,6 +43,7 @@ class Runner:
     def __init__(self, cfg: DictConfig, progress: bool = True):
         self.cfg, self.progress = cfg, progress
         self.cache = Cache(cfg.paths.cache)
+        sweep_stale_tmp(cfg.paths.cache)
         d = cfg.dataset
         self.objects: list[ObjectSpec] = load_dataset(d.name, d.root, d.num_objects, d.base_seed, d.mesh_resolution,
                                                       d.extent, list(d.objects) if d.objects else None)

@@ -97,7 +97,8 @@ def test_table2_sweep_and_report(sweep_store):
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL], ids=["sigint", "sigkill"])
 def test_interrupted_sweep_resumes_without_recomputing_finished_entries(tmp_path, sig):
     """Kill a 2-job multirun once the first job's samples exist, run the same command again:
-    it finishes, reuses every complete entry, and no run is left RUNNING."""
+    it finishes, reuses every complete entry, and no run is left RUNNING. A SIGKILLed writer
+    cannot clean up its temp folder; it is never read as an entry (and is swept after an hour)."""
     env = dict(os.environ, PYOPENGL_PLATFORM="egl", MLFLOW_TRACKING_URI=f"sqlite:///{tmp_path}/mlflow.db")
     sweep = ["debug=default", "sampler.steps=30", "guidance.lambda_g=1,2", "-m"]
     proc = subprocess.Popen([sys.executable, "-m", "pipeline", f"paths.outputs={tmp_path}", *sweep], cwd=REPO, env=env,
@@ -121,7 +122,10 @@ def test_interrupted_sweep_resumes_without_recomputing_finished_entries(tmp_path
     assert resumed["metrics.computed.guided_sample"].sum() == 4 - sampled_before
     assert set(runs["status"]) <= {"FINISHED", "KILLED"}
     assert all((p / "manifest.json").is_file() for p in complete)
-    assert not list(tmp_path.glob("cache/*/*/.tmp-*"))
+    entries = [p for p in tmp_path.glob("cache/*/*/*") if p.is_dir() and not p.name.startswith(".")]
+    assert entries and all((p / "manifest.json").is_file() for p in entries)
+    if sig == signal.SIGINT:
+        assert not list(tmp_path.glob("cache/*/*/.tmp-*"))
 
 
 @pytest.mark.slow
