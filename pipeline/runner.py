@@ -149,13 +149,13 @@ class Runner:
         key = stage_key(stage, self.cfg, {"decode": decode_key, "render_observations": render_key})
         by_entry = {o.entry: e for o, e in zip(self.objects, decode_entries)}
         perceptual = _perceptual(self.cfg.score.perceptual.net, self.cfg.score.perceptual.fallback_net)
+        level = self.cfg.observability.name
 
         def compute(specs: list[ObjectSpec]) -> None:
             for spec in tqdm(specs, desc="align + score", disable=not self.progress, leave=False):
                 d = by_entry[spec.entry]
                 data = render_observations.load(render_entries[spec.entry])
                 with self.cache.writer(stage, key, spec.entry) as tmp:
-                    level = self.cfg.observability.name
                     align_score.run(self.cfg, decode.load_mesh(d), np.load(d / "logits.npy"), load_mesh(data["gt_path"]),
                                     data["novel"][level], perceptual, tmp, gt_views=data["novel_gt"][level])
 
