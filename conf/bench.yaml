@@ -4,7 +4,7 @@ defaults:
   - _self_
 bench:
   batches: [1, 8, 30]
-  repeats: 3            # timed repetitions of each step measurement (median reported)
+  repeats: 7            # timed repetitions of each step measurement (median reported; this 2-core machine varies by ~10 % between runs)
   objects: 8            # evaluation objects used for the method and scoring timings
   method_steps: 50      # sampling steps for the per-method timings
 tracking:

@@ -20,6 +20,8 @@ train:
   pointmap_prob: 0.5
   ema_decay: 0.998
   vae_from: null           # path of an earlier weights file: reuse its VAE, train only the flow
+  decoder_refit_from: null # path of an earlier weights file: keep its encoder, flow and latent statistics, train only a new decoder (model.decoder_*)
+  decoder_steps: 2400      # steps of that decoder-only training
   vae_max_minutes: 20.0    # wall-clock caps per phase (the step counts normally end first)
   flow_max_minutes: 55.0
 views:
@@ -39,6 +41,10 @@ model:
   image: 64
   feat: 48
   sub: 4
+  decoder_width: 32        # 3x3x3 trunk channels at the latent resolution (guidance runs the decoder forward and backward every step)
+  decoder_blocks: 2
+  decoder_tail: 32         # channels after the stride-2 upsampling
+  decoder_tail_layers: 0   # extra 1x1 layers there (the first shipped decoder: width 64, tail 48, 1 extra layer)
 tracking:
   enabled: true
   uri: null

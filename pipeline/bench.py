@@ -78,7 +78,35 @@ def step_costs(runner: Runner, inputs, batch: int, repeats: int) -> dict:
            "floor_s": _median_time(floor, repeats), "energy_s": _median_time(energy_only, repeats)}
     out["ratio"] = out["guided_s"] / out["unguided_s"]
     out["overhead_vs_floor"] = out["guided_s"] / out["floor_s"]
+    out["guided_gflop"] = _gflop(guided_step)
+    out["guided_gflop_per_s"] = out["guided_gflop"] / out["guided_s"]
     return out
+
+
+def _gflop(fn) -> float:
+    """Matrix-multiply and convolution GFLOP of one call (torch's FLOP counter; elementwise
+    work such as norms and activations is not counted)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops() / 1e9
+
+
+def matmul_peak_gflop_per_s(size: int = 2048, repeats: int = 5) -> float:
+    """The rate of a large fp32 matrix multiply on this machine: the practical compute ceiling
+    that the batching gain is measured against."""
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    return 2 * size ** 3 / 1e9 / _median_time(lambda: a @ b, repeats)
+
+
+def batching_bound(step: dict, peak: float) -> dict:
+    """What the batching gain could be at best: the largest batch's FLOPs per object at the
+    machine's matmul rate, over the batch-1 time per object."""
+    sizes = sorted(step, key=int)
+    one, big = step[sizes[0]], step[sizes[-1]]
+    per_object_floor = big["guided_gflop"] / int(sizes[-1]) / peak
+    return {"matmul_peak_gflop_per_s": peak, "best_possible_gain": per_object_floor / (one["guided_s"] / int(sizes[0]))}
 
 
 def ray_build(render_entry: Path, resolution: int) -> dict:
@@ -131,15 +159,19 @@ def method_costs(runner: Runner, inputs, steps: int) -> dict:
 
 def to_markdown(result: dict) -> str:
     """The benchmark as Markdown tables."""
-    lines = [f"Machine: {result['machine']}", "", "| batch | unguided s | guided s | floor s | guided/unguided | guided/floor |",
-             "|---|---|---|---|---|---|"]
+    lines = [f"Machine: {result['machine']}", "",
+             "| batch | unguided s | guided s | floor s | guided/unguided | guided/floor | guided GFLOP/s |",
+             "|---|---|---|---|---|---|---|"]
     for b, s in result["step"].items():
-        lines.append(f"| {b} | {s['unguided_s']:.4f} | {s['guided_s']:.4f} | {s['floor_s']:.4f} | {s['ratio']:.2f} | {s['overhead_vs_floor']:.2f} |")
+        lines.append(f"| {b} | {s['unguided_s']:.4f} | {s['guided_s']:.4f} | {s['floor_s']:.4f} | {s['ratio']:.2f} | "
+                     f"{s['overhead_vs_floor']:.2f} | {s['guided_gflop_per_s']:.0f} |")
+    bound = result["batching_bound"]
     lines += ["", f"energy share of a guided step: {result['energy_share']:.3f}",
               f"ray build (5 views 256x256, {result['rays']['rays']} rays): {result['rays']['build_s']:.3f} s",
               f"score per object: {result['score']['per_object_s']:.2f} s "
               f"({', '.join(f'{k} {v:.2f}' for k, v in result['score']['breakdown'].items())})",
-              f"per-object batch-30 vs batch-1 step time: {result['batching_gain']:.3f}", "",
+              f"per-object batch-30 vs batch-1 step time: {result['batching_gain']:.3f} (best possible at the "
+              f"{bound['matmul_peak_gflop_per_s']:.0f} GFLOP/s of a 2048^2 fp32 matmul: {bound['best_possible_gain']:.3f})", "",
               "| method | s / object | steps |", "|---|---|---|"]
     lines += [f"| {k} | {v['per_object_s']:.2f} | {v['steps']} |" for k, v in result["methods"].items()]
     lines += ["", f"peak RSS: {result['peak_rss_mb']:.0f} MB"]
@@ -163,6 +195,7 @@ def main(cfg: DictConfig) -> None:
     result["energy_share"] = big["energy_s"] / big["guided_s"]
     one = result["step"][str(min(cfg.bench.batches))]
     result["batching_gain"] = (big["guided_s"] / max(cfg.bench.batches)) / one["guided_s"]
+    result["batching_bound"] = batching_bound(result["step"], matmul_peak_gflop_per_s())
     result["rays"] = ray_build(render_entries[0], runner.backbone.grid_resolution)
     result["score"] = score_cost(runner, render_entries[: cfg.bench.objects], inputs)
     result["methods"] = method_costs(runner, inputs, cfg.bench.method_steps)

@@ -4,7 +4,9 @@ Writes the shipped weights and their provenance JSON; logs losses to MLflow.
 """
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
+import hashlib
 import json
 import time
 from pathlib import Path
@@ -14,9 +16,9 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from stages.backbones.tiny.backbone import DEFAULT_WEIGHTS, save_weights
+from stages.backbones.tiny.backbone import DEFAULT_WEIGHTS, TinyBackbone, save_weights
 from stages.backbones.tiny.model import TinyConfig
-from stages.backbones.tiny.train import (DATA_VERSION, TrainSettings, ViewSettings, build_training_set, encode_all,
+from stages.backbones.tiny.train import (DATA_VERSION, DECODER_FIELDS, TrainSettings, ViewSettings, build_training_set, encode_all,
                                           load_vae, settings_dict, train_flow, train_vae)
 
 REPO = Path(__file__).resolve().parents[1]
@@ -34,7 +36,7 @@ def _logger(cfg: DictConfig):
 
 @hydra.main(config_path="../conf", config_name="train", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    """Build the training set, train VAE then flow, save weights + provenance."""
+    """Build the training set, train VAE then flow (or only a new decoder), save weights + provenance."""
     torch.set_num_threads(cfg.threads)
     settings = TrainSettings(**OmegaConf.to_container(cfg.train, resolve=True))
     views = ViewSettings(**OmegaConf.to_container(cfg.views, resolve=True))
@@ -48,27 +50,52 @@ def main(cfg: DictConfig) -> None:
         data = build_training_set(settings, model, views, data_path)
         grids = np.unpackbits(data["occ"], axis=1)[:, : model.grid ** 3]
         occ = torch.from_numpy(grids).view(-1, model.grid, model.grid, model.grid).bool()
-        if settings.vae_from:
-            vae = load_vae(settings.vae_from, model)
-            vae_losses = json.loads(Path(settings.vae_from).with_suffix(".json").read_text())["final_losses"]
-            vae_losses = {k: v for k, v in vae_losses.items() if k.startswith("vae")}
+        if settings.decoder_refit_from:
+            model, vae, flow, mean, std, losses, base = _refit_decoder(settings, model, occ, log)
         else:
-            vae, vae_losses = train_vae(occ, settings, model, log, time.time() + settings.vae_max_minutes * 60)
-        latents = encode_all(vae, occ)
-        mean, std = latents.mean(dim=(0, 1)), latents.std(dim=(0, 1)).clamp_min(1e-3)
-        normalised = (latents - mean) / std
-        flow, flow_losses = train_flow(normalised, data, settings, model, log, time.time() + settings.flow_max_minutes * 60)
+            model, vae, flow, mean, std, losses = _train_vae_and_flow(settings, model, occ, data, log)
+            base = {}
         out = Path(cfg.output) if cfg.output else DEFAULT_WEIGHTS
-        provenance = settings_dict(settings, model, views) | {
-            "final_losses": vae_losses | flow_losses, "minutes": (time.time() - start) / 60,
+        provenance = settings_dict(settings, model, views) | base | {
+            "final_losses": losses, "minutes": (time.time() - start) / 60,
             "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
             "torch": torch.__version__, "threads": cfg.threads,
             "note": "trained on the synthetic training split only (seeds disjoint from the 30 evaluation objects)"}
         save_weights(out, vae, flow, mean, std, provenance)
         if run is not None:
-            log(vae_losses | flow_losses, 0)
+            log(losses, 0)
             run.log_artifact(str(out.with_suffix(".json")))
         print(f"saved {out} ({out.stat().st_size / 1e6:.1f} MB) after {provenance['minutes']:.1f} min")
+
+
+def _train_vae_and_flow(settings: TrainSettings, model: TinyConfig, occ: torch.Tensor, data: dict, log):
+    """The VAE (trained, or reused with ``vae_from``), then the flow on its normalised means."""
+    if settings.vae_from:
+        vae, model = load_vae(settings.vae_from, model)
+        vae_losses = json.loads(Path(settings.vae_from).with_suffix(".json").read_text())["final_losses"]
+        vae_losses = {k: v for k, v in vae_losses.items() if k.startswith("vae")}
+    else:
+        vae, vae_losses = train_vae(occ, settings, model, log, time.time() + settings.vae_max_minutes * 60)
+    latents = encode_all(vae, occ)
+    mean, std = latents.mean(dim=(0, 1)), latents.std(dim=(0, 1)).clamp_min(1e-3)
+    flow, flow_losses = train_flow((latents - mean) / std, data, settings, model, log,
+                                   time.time() + settings.flow_max_minutes * 60)
+    return model, vae, flow, mean, std, vae_losses | flow_losses
+
+
+def _refit_decoder(settings: TrainSettings, model: TinyConfig, occ: torch.Tensor, log):
+    """A new decoder (the configured decoder sizes) for the encoder, flow and latent statistics
+    of an existing weights file, which are kept bit for bit; provenance records that file."""
+    path = Path(settings.decoder_refit_from)
+    base = TinyBackbone.load(path)
+    model = dataclasses.replace(base.cfg, **{k: getattr(model, k) for k in DECODER_FIELDS})
+    vae, losses = train_vae(occ, settings, model, log, time.time() + settings.vae_max_minutes * 60,
+                            frozen_encoder=base.vae.encoder)
+    base_provenance = json.loads(path.with_suffix(".json").read_text())
+    flow_losses = {k: v for k, v in base_provenance.get("final_losses", {}).items() if k.startswith("flow")}
+    record = {"decoder_refit_of": {"path": str(path), "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+                                   "provenance": base_provenance}}
+    return model, vae, base.flow, base.mean, base.std, losses | flow_losses, record
 
 
 class _Null:

@@ -178,3 +178,22 @@ def test_mlflow_server_serves_parent_and_child_runs(sweep_store):
     finally:
         server.terminate()
         server.wait(timeout=30)
+
+
+def test_bench_writes_every_measured_key(tmp_path):
+    import json
+
+    result = run_pipeline(["debug=default", "bench.batches=[1,2]", "bench.repeats=1", "bench.objects=2",
+                           "bench.method_steps=2"], tmp_path, module="pipeline.bench")
+    assert result.returncode == 0, result.stderr[-3000:]
+    bench = json.loads((tmp_path / "bench" / "bench.json").read_text())
+    for batch in ("1", "2"):
+        step = bench["step"][batch]
+        assert step["ratio"] == pytest.approx(step["guided_s"] / step["unguided_s"])
+        assert step["overhead_vs_floor"] == pytest.approx(step["guided_s"] / step["floor_s"])
+        assert step["guided_gflop"] > 0 and step["guided_gflop_per_s"] > 0
+    assert bench["step"]["2"]["guided_gflop"] == pytest.approx(2 * bench["step"]["1"]["guided_gflop"], rel=0.05)
+    assert 0 < bench["energy_share"] < 1 and bench["rays"]["build_s"] > 0 and bench["score"]["per_object_s"] > 0
+    assert 0 < bench["batching_bound"]["best_possible_gain"] and bench["batching_bound"]["matmul_peak_gflop_per_s"] > 0
+    assert set(bench["methods"]) == {"prior", "spacecontrol", "mv", "ours", "ours_mv"}
+    assert bench["peak_rss_mb"] > 0 and "guided GFLOP/s" in (tmp_path / "bench" / "bench.md").read_text()

@@ -61,7 +61,7 @@ class TinyBackbone(Backbone):
         if not path.is_file():
             raise FileNotFoundError(f"tiny backbone weights not found at {path}; train them with `python -m pipeline.train`")
         with safe_open(str(path), "pt") as f:
-            cfg = TinyConfig(**json.loads(f.metadata()["config"]))
+            cfg = TinyConfig.from_dict(json.loads(f.metadata()["config"]))
         tensors = load_file(str(path))
         vae, flow = VAE(cfg), FlowDiT(cfg)
         vae.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("vae.")})

@@ -32,10 +32,24 @@ class TinyConfig:
     image: int = 64
     feat: int = 48
     sub: int = 4
+    decoder_width: int = 32
+    decoder_blocks: int = 2
+    decoder_tail: int = 32
+    decoder_tail_layers: int = 0
 
     def to_dict(self) -> dict:
         """Plain dict for provenance JSON."""
         return asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "TinyConfig":
+        """Sizes read from a weights file; files written before the decoder sizes were recorded
+        hold the original, heavier decoder (LEGACY_DECODER), so they still load unchanged."""
+        return cls(**(LEGACY_DECODER | values))
+
+
+# The decoder of weights files that predate the decoder_* sizes (64-channel trunk, two 48-channel tail layers).
+LEGACY_DECODER = {"decoder_width": 64, "decoder_blocks": 2, "decoder_tail": 48, "decoder_tail_layers": 1}
 
 
 def _gn(c: int) -> nn.GroupNorm:
@@ -54,6 +68,19 @@ class ResBlock3d(nn.Module):
         return x + self.body(x)
 
 
+def _decoder(cfg: TinyConfig) -> nn.Sequential:
+    """Latent grid -> 2^3 sub-voxel logits per latent-grid-doubled cell: a 3x3x3 trunk at the
+    latent resolution, a stride-2 transposed convolution, then 1x1 layers (cost scales with
+    decoder_width^2 in the trunk and decoder_tail at twice the latent resolution)."""
+    w, tail = cfg.decoder_width, cfg.decoder_tail
+    layers: list[nn.Module] = [nn.Conv3d(cfg.channels, w, 3, padding=1)]
+    layers += [ResBlock3d(w) for _ in range(cfg.decoder_blocks)]
+    layers += [nn.ConvTranspose3d(w, tail, 2, stride=2), _gn(tail), nn.SiLU()]
+    for _ in range(cfg.decoder_tail_layers):
+        layers += [nn.Conv3d(tail, tail, 1), _gn(tail), nn.SiLU()]
+    return nn.Sequential(*layers, nn.Conv3d(tail, 8, 1))
+
+
 class VAE(nn.Module):
     """Occupancy (B,R,R,R) <-> latent tokens (B, L^3, C); the decoder is kept light
     because guidance runs it forward and backward at every sampling step."""
@@ -67,10 +94,7 @@ class VAE(nn.Module):
             nn.Conv3d(16, 32, 4, stride=2, padding=1), ResBlock3d(32),
             nn.Conv3d(32, 64, 4, stride=2, padding=1), ResBlock3d(64),
             _gn(64), nn.SiLU(), nn.Conv3d(64, 2 * C, 1))
-        self.decoder = nn.Sequential(
-            nn.Conv3d(C, 64, 3, padding=1), ResBlock3d(64), ResBlock3d(64),
-            nn.ConvTranspose3d(64, 48, 2, stride=2), _gn(48), nn.SiLU(),
-            nn.Conv3d(48, 48, 1), _gn(48), nn.SiLU(), nn.Conv3d(48, 8, 1))
+        self.decoder = _decoder(cfg)
 
     def encode(self, occ: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Posterior mean and log-variance as tokens (B, L^3, C)."""

@@ -17,6 +17,7 @@ from typing import Callable
 import numpy as np
 import torch
 import torch.nn.functional as F
+from torch import nn
 from tqdm import tqdm
 
 from stages.backbones.tiny.model import VAE, FlowDiT, TinyConfig
@@ -55,6 +56,8 @@ class TrainSettings:
     pointmap_prob: float = 0.5
     ema_decay: float = 0.998
     vae_from: str | None = None
+    decoder_refit_from: str | None = None
+    decoder_steps: int = 2400
     vae_max_minutes: float = 20.0
     flow_max_minutes: float = 55.0
 
@@ -86,13 +89,24 @@ def _render_training_object(args: tuple) -> dict:
 DATA_VERSION = 2  # bump when the rendering of training views changes (2: outward-facing meshes)
 
 
-def load_vae(path: str | Path, cfg: TinyConfig) -> VAE:
-    """A VAE from an earlier weights file (to retrain only the flow)."""
+def load_vae(path: str | Path, cfg: TinyConfig) -> tuple[VAE, TinyConfig]:
+    """A VAE from an earlier weights file (to retrain only the flow), and ``cfg`` with that
+    file's decoder sizes (the VAE keeps the decoder it was trained with)."""
+    import dataclasses
+    import json
+
+    from safetensors import safe_open
     from safetensors.torch import load_file
 
+    with safe_open(str(path), "pt") as f:
+        stored = TinyConfig.from_dict(json.loads(f.metadata()["config"]))
+    cfg = dataclasses.replace(cfg, **{k: getattr(stored, k) for k in DECODER_FIELDS})
     vae = VAE(cfg)
     vae.load_state_dict({k[4:]: v for k, v in load_file(str(path)).items() if k.startswith("vae.")})
-    return vae.eval()
+    return vae.eval(), cfg
+
+
+DECODER_FIELDS = ("decoder_width", "decoder_blocks", "decoder_tail", "decoder_tail_layers")
 
 
 def build_training_set(settings: TrainSettings, cfg: TinyConfig, views: ViewSettings, path: Path) -> dict:
@@ -141,17 +155,26 @@ def soft_iou_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 
 def train_vae(occ: torch.Tensor, settings: TrainSettings, cfg: TinyConfig, log: LogFn,
-              deadline: float) -> tuple[VAE, dict]:
-    """Train the VAE on occupancy grids (N, R, R, R) bool; returns it and final losses."""
+              deadline: float, frozen_encoder: nn.Module | None = None) -> tuple[VAE, dict]:
+    """Train the VAE on occupancy grids (N, R, R, R) bool; returns it and final losses.
+
+    With ``frozen_encoder`` only a new decoder (cfg's decoder sizes) is trained against that
+    encoder for ``decoder_steps``: the latent space, hence a flow trained on it, is unchanged.
+    """
     gen = torch.Generator().manual_seed(settings.seed)
     torch.manual_seed(settings.seed)
     vae = VAE(cfg)
-    opt = torch.optim.AdamW(vae.parameters(), lr=settings.vae_lr, weight_decay=1e-4)
+    steps = settings.vae_steps
+    if frozen_encoder is not None:
+        vae.encoder.load_state_dict(frozen_encoder.state_dict())
+        vae.encoder.requires_grad_(False)
+        steps = settings.decoder_steps
+    opt = torch.optim.AdamW([p for p in vae.parameters() if p.requires_grad], lr=settings.vae_lr, weight_decay=1e-4)
     last = {}
-    bar = tqdm(range(settings.vae_steps), desc="vae")
+    bar = tqdm(range(steps), desc="vae" if frozen_encoder is None else "decoder")
     for step in bar:
         for group in opt.param_groups:
-            group["lr"] = _cosine_lr(step, settings.vae_steps, settings.vae_lr)
+            group["lr"] = _cosine_lr(step, steps, settings.vae_lr)
         idx = torch.randint(len(occ), (settings.vae_batch,), generator=gen)
         target = _augment(occ[idx].float(), gen)
         mean, logvar = vae.encode(target)
