@@ -1,8 +1,9 @@
 """`python -m pipeline.bench`: what guidance costs, measured on the embedded backbone.
 
 Prints a table and writes outputs/bench/bench.{json,md}. Keys: step.<batch>.{unguided_s,
-guided_s, floor_s, ratio, overhead_vs_floor} (floor = one forward + backward of the velocity
-network and the decoder alone), energy_share, rays.{build_s, per_s}, score.per_object_s with a
+guided_s, floor_s, ratio, overhead_vs_floor, guided_gflop, guided_gflop_per_s, guided_op_shares}
+(floor = one forward + backward of the velocity network and the decoder alone), energy_share,
+batching_gain and batching_bound, rays.{build_s, per_s}, score.per_object_s with a
 breakdown, methods.<name>.per_object_s, peak_rss_mb, and the machine it ran on.
 """
 from __future__ import annotations
@@ -79,6 +80,7 @@ def step_costs(runner: Runner, inputs, batch: int, repeats: int) -> dict:
     out["ratio"] = out["guided_s"] / out["unguided_s"]
     out["overhead_vs_floor"] = out["guided_s"] / out["floor_s"]
     out["guided_gflop"] = _gflop(guided_step)
+    out["guided_op_shares"] = op_shares(guided_step)
     out["guided_gflop_per_s"] = out["guided_gflop"] / out["guided_s"]
     return out
 
@@ -98,6 +100,36 @@ def matmul_peak_gflop_per_s(size: int = 2048, repeats: int = 5) -> float:
     that the batching gain is measured against."""
     a, b = torch.randn(size, size), torch.randn(size, size)
     return 2 * size ** 3 / 1e9 / _median_time(lambda: a @ b, repeats)
+
+
+def _op_category(name: str) -> str:
+    """Which kind of work an aten operator is, for the profile of a guided step."""
+    if "scaled_dot_product" in name or "attention" in name:
+        return "attention"
+    if name in ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm") or "convolution" in name:
+        return "matmul_conv"
+    if name in ("aten::copy_", "aten::fill_", "aten::zero_", "aten::clone", "aten::cat", "aten::contiguous"):
+        return "copies"
+    return "elementwise_norm"
+
+
+def op_shares(fn, repeats: int = 3) -> dict[str, float]:
+    """Share of the self CPU time of aten operators per kind (matmul/conv, attention,
+    elementwise and norms, copies) over ``repeats`` calls under torch's profiler: what the
+    time goes to, hence what a larger batch can and cannot amortise."""
+    from torch.profiler import ProfilerActivity, profile
+
+    fn()
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(repeats):
+            fn()
+    totals: dict[str, float] = {}
+    for event in prof.key_averages():
+        if event.key.startswith("aten::"):
+            kind = _op_category(event.key)
+            totals[kind] = totals.get(kind, 0.0) + event.self_cpu_time_total
+    whole = sum(totals.values()) or 1.0
+    return {kind: value / whole for kind, value in sorted(totals.items())}
 
 
 def batching_bound(step: dict, peak: float) -> dict:
@@ -166,12 +198,18 @@ def to_markdown(result: dict) -> str:
         lines.append(f"| {b} | {s['unguided_s']:.4f} | {s['guided_s']:.4f} | {s['floor_s']:.4f} | {s['ratio']:.2f} | "
                      f"{s['overhead_vs_floor']:.2f} | {s['guided_gflop_per_s']:.0f} |")
     bound = result["batching_bound"]
+    kinds = sorted({k for st in result["step"].values() for k in st["guided_op_shares"]})
     lines += ["", f"energy share of a guided step: {result['energy_share']:.3f}",
               f"ray build (5 views 256x256, {result['rays']['rays']} rays): {result['rays']['build_s']:.3f} s",
               f"score per object: {result['score']['per_object_s']:.2f} s "
               f"({', '.join(f'{k} {v:.2f}' for k, v in result['score']['breakdown'].items())})",
               f"per-object batch-30 vs batch-1 step time: {result['batching_gain']:.3f} (best possible at the "
-              f"{bound['matmul_peak_gflop_per_s']:.0f} GFLOP/s of a 2048^2 fp32 matmul: {bound['best_possible_gain']:.3f})", "",
+              f"{bound['matmul_peak_gflop_per_s']:.0f} GFLOP/s of a 2048^2 fp32 matmul: {bound['best_possible_gain']:.3f})",
+              "", "Share of a guided step's operator time by kind (torch profiler, self time of aten ops):", "",
+              "| batch | " + " | ".join(kinds) + " |", "|---|" + "---|" * len(kinds)]
+    lines += [f"| {b} | " + " | ".join(f"{st['guided_op_shares'].get(k, 0.0):.2f}" for k in kinds) + " |"
+              for b, st in result["step"].items()]
+    lines += ["",
               "| method | s / object | steps |", "|---|---|---|"]
     lines += [f"| {k} | {v['per_object_s']:.2f} | {v['steps']} |" for k, v in result["methods"].items()]
     lines += ["", f"peak RSS: {result['peak_rss_mb']:.0f} MB"]

@@ -192,6 +192,7 @@ def test_bench_writes_every_measured_key(tmp_path):
         assert step["ratio"] == pytest.approx(step["guided_s"] / step["unguided_s"])
         assert step["overhead_vs_floor"] == pytest.approx(step["guided_s"] / step["floor_s"])
         assert step["guided_gflop"] > 0 and step["guided_gflop_per_s"] > 0
+        assert sum(step["guided_op_shares"].values()) == pytest.approx(1.0) and step["guided_op_shares"]["matmul_conv"] > 0
     assert bench["step"]["2"]["guided_gflop"] == pytest.approx(2 * bench["step"]["1"]["guided_gflop"], rel=0.05)
     assert 0 < bench["energy_share"] < 1 and bench["rays"]["build_s"] > 0 and bench["score"]["per_object_s"] > 0
     assert 0 < bench["batching_bound"]["best_possible_gain"] and bench["batching_bound"]["matmul_peak_gflop_per_s"] > 0
