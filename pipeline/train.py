@@ -17,8 +17,8 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from stages.backbones.tiny.backbone import DEFAULT_WEIGHTS, TinyBackbone, save_weights
-from stages.backbones.tiny.model import TinyConfig
-from stages.backbones.tiny.train import (DATA_VERSION, DECODER_FIELDS, TrainSettings, ViewSettings, build_training_set, encode_all,
+from stages.backbones.tiny.model import DECODER_FIELDS, TinyConfig
+from stages.backbones.tiny.train import (DATA_VERSION, TrainSettings, ViewSettings, build_training_set, encode_all,
                                           load_vae, settings_dict, train_flow, train_vae)
 
 REPO = Path(__file__).resolve().parents[1]

@@ -32,6 +32,14 @@ def save_weights(path: Path, vae: VAE, flow: FlowDiT, latent_mean: torch.Tensor,
     meta_tmp.replace(meta)
 
 
+def weights_config(path: str | Path) -> TinyConfig:
+    """The model sizes stored in a weights file's metadata (read without loading the tensors)."""
+    from safetensors import safe_open
+
+    with safe_open(str(path), "pt") as f:
+        return TinyConfig.from_dict(json.loads(f.metadata()["config"]))
+
+
 class TinyBackbone(Backbone):
     """Small SAM-3D-shaped model trained by this project; runs on a laptop CPU.
 
@@ -54,14 +62,12 @@ class TinyBackbone(Backbone):
     @classmethod
     def load(cls, path: str | Path = DEFAULT_WEIGHTS, device: str = "cpu") -> "TinyBackbone":
         """Load shipped weights (safetensors: no pickle, nothing executed on load)."""
-        from safetensors import safe_open
         from safetensors.torch import load_file
 
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"tiny backbone weights not found at {path}; train them with `python -m pipeline.train`")
-        with safe_open(str(path), "pt") as f:
-            cfg = TinyConfig.from_dict(json.loads(f.metadata()["config"]))
+        cfg = weights_config(path)
         tensors = load_file(str(path))
         vae, flow = VAE(cfg), FlowDiT(cfg)
         vae.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("vae.")})

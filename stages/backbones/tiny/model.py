@@ -50,6 +50,7 @@ class TinyConfig:
 
 # The decoder of weights files that predate the decoder_* sizes (64-channel trunk, two 48-channel tail layers).
 LEGACY_DECODER = {"decoder_width": 64, "decoder_blocks": 2, "decoder_tail": 48, "decoder_tail_layers": 1}
+DECODER_FIELDS = tuple(LEGACY_DECODER)
 
 
 def _gn(c: int) -> nn.GroupNorm:

@@ -20,7 +20,7 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm import tqdm
 
-from stages.backbones.tiny.model import VAE, FlowDiT, TinyConfig
+from stages.backbones.tiny.model import DECODER_FIELDS, VAE, FlowDiT, TinyConfig
 
 LogFn = Callable[[dict, int], None]
 
@@ -93,20 +93,16 @@ def load_vae(path: str | Path, cfg: TinyConfig) -> tuple[VAE, TinyConfig]:
     """A VAE from an earlier weights file (to retrain only the flow), and ``cfg`` with that
     file's decoder sizes (the VAE keeps the decoder it was trained with)."""
     import dataclasses
-    import json
 
-    from safetensors import safe_open
     from safetensors.torch import load_file
 
-    with safe_open(str(path), "pt") as f:
-        stored = TinyConfig.from_dict(json.loads(f.metadata()["config"]))
+    from stages.backbones.tiny.backbone import weights_config
+
+    stored = weights_config(path)
     cfg = dataclasses.replace(cfg, **{k: getattr(stored, k) for k in DECODER_FIELDS})
     vae = VAE(cfg)
     vae.load_state_dict({k[4:]: v for k, v in load_file(str(path)).items() if k.startswith("vae.")})
     return vae.eval(), cfg
-
-
-DECODER_FIELDS = ("decoder_width", "decoder_blocks", "decoder_tail", "decoder_tail_layers")
 
 
 def build_training_set(settings: TrainSettings, cfg: TinyConfig, views: ViewSettings, path: Path) -> dict:
