@@ -8,6 +8,32 @@ tracking:
 paths:
   outputs: ${repo_root:}/outputs
   tables: ${paths.outputs}/tables
+# What the tables show. The paper's numbers (SAM 3D on GSO-30, LPIPS) are printed beside ours only
+# to show the row structure: they are not comparable with the embedded backbone's.
+tables:
+  table2:
+    rows:   # ablation_row param -> label (Markdown, LaTeX) and the paper's CD / LPIPS
+      - {id: 1_baseline, md: "Baseline (λg=1, λf=1, steps=50)", tex: 'Baseline ($\lambda_g=1, \lambda_f=1$, steps=50)', paper_cd: 15.1, paper_lpips: 0.341}
+      - {id: 2_lambda_g4, md: "(+) λg = 4", tex: '(+) $\lambda_g = 4$', paper_cd: 4.01, paper_lpips: 0.287}
+      - {id: 3_lambda_f2, md: "(+) λf = 2", tex: '(+) $\lambda_f = 2$', paper_cd: 3.54, paper_lpips: 0.275}
+      - {id: 4_steps200, md: "(+) Increase steps to 200", tex: "(+) Increase steps to 200", paper_cd: 0.98, paper_lpips: 0.228}
+      - {id: 5_cooldown, md: "(+) Guidance weight cooldown", tex: "(+) Guidance weight cooldown", paper_cd: 1.45, paper_lpips: 0.220}
+  table1:
+    methods:   # method name -> row label, in the paper's order
+      - {name: prior, label: "Prior (SAM 3D role)"}
+      - {name: matching_cond, label: "+ matching 3D cond."}
+      - {name: mv, label: "MV-SAM3D"}
+      - {name: mv_matching_cond, label: "+ matching 3D cond."}
+      - {name: spacecontrol, label: "SpaceControl"}
+      - {name: tto, label: "Test-time optimisation"}
+      - {name: ours, label: "Ours"}
+      - {name: ours_mv, label: "Ours + MV"}
+    single_view_only_at: low   # the prior's single-view row is shown at this level only (as the paper)
+caption: >-
+  CD: squared Chamfer distance (sum of both directions) x 1e3; SD: mean unsquared ground-truth-to-prediction
+  distance x 1e3; both after independent [-1, 1] normalisation and ICP, {num_points} surface samples.
+  IoU: voxel IoU at the backbone's grid in the canonical frame. Perceptual: {perceptual} over {novel_views} novel views
+  >= {novel_min_angle} degrees from every source view. Embedded backbone and benchmark unless stated.
 hydra:
   run:
     dir: ${paths.outputs}/hydra/report/${now:%Y-%m-%d_%H-%M-%S}

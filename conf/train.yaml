@@ -2,6 +2,8 @@
 defaults:
   - _self_
 threads: 2
+paths:
+  outputs: ${repo_root:}/outputs   # training-set cache (train_data/) and the default MLflow store
 output: null          # default: stages/backbones/tiny/weights/tiny.safetensors
 train:
   seed: 0
@@ -50,6 +52,6 @@ tracking:
   uri: null
 hydra:
   run:
-    dir: outputs/hydra/train/${now:%Y-%m-%d_%H-%M-%S}
+    dir: ${paths.outputs}/hydra/train/${now:%Y-%m-%d_%H-%M-%S}
   job:
     chdir: false

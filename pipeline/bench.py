@@ -19,16 +19,21 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from hydra.utils import instantiate
+
 from pipeline import config as _config  # noqa: F401
 from pipeline.cache import atomic_write_json, atomic_write_text
-from pipeline.runner import PRIOR_METHOD, Runner, _perceptual
-from stages import render_observations
+from pipeline.experiment import Experiment
+from pipeline.graph import NOVEL, RENDER, method_config, observation_graph
+from stages.align_score import perceptual_metric
 from stages.datasets.meshing import load_mesh
 from stages.decode import logits_to_mesh
-from stages.guidance.ray_likelihood import RayObservations, ray_nll
+from stages.guidance.ray_likelihood import ray_nll_terms
+from stages.inputs import object_inputs
+from stages.methods.base import view_batch
 from stages.methods.guided import GuidanceTrace, guided_velocity, ray_energy
 from stages.methods.multiview import single_view
-from stages.methods.run import _view_batch, guidance_settings, observations, sample
+from stages.methods.ours import guidance_settings, likelihood_of, likelihood_rays, observe
 from stages.metrics.scoring import score_object
 
 
@@ -42,15 +47,17 @@ def _median_time(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
-def step_costs(runner: Runner, inputs, batch: int, repeats: int) -> dict:
+def step_costs(experiment: Experiment, inputs, batch: int, repeats: int) -> dict:
     """Unguided, guided and floor cost of one sampling step at ``batch`` objects."""
-    cfg, bb = runner.cfg, runner.backbone
+    cfg, bb = experiment.cfg, experiment.context.backbone
     objs = [inputs[i % len(inputs)] for i in range(batch)]
-    cond = bb.condition(_view_batch(objs, 0, False))
+    cond = bb.condition(view_batch(objs, 0, False))
     interval = tuple(cfg.sampler.cfg_interval)
     base = single_view(bb, cond, cfg.sampler.cfg_strength, interval)
-    obs = observations(bb, objs)
-    energy = ray_energy(bb.decode_logits, obs, cfg.guidance.lambda_f, cfg.guidance.reduction, cfg.guidance.terms)
+    likelihood = likelihood_of(cfg.guidance)
+    obs = observe(likelihood, objs, bb)
+    energy = ray_energy(bb.decode_logits, obs, cfg.guidance.lambda_f, cfg.guidance.reduction, cfg.guidance.terms,
+                        likelihood.grid_logits)
     guided = guided_velocity(base, energy, guidance_settings(cfg.guidance), GuidanceTrace())
     x = {"shape": torch.stack([o.noise for o in objs])}
     t = torch.tensor([0.3])
@@ -73,7 +80,8 @@ def step_costs(runner: Runner, inputs, batch: int, repeats: int) -> dict:
 
     def energy_only():
         lg = logits.clone().requires_grad_(True)
-        torch.autograd.grad(ray_nll(lg, obs, cfg.guidance.lambda_f, cfg.guidance.reduction).sum(), lg)
+        terms = ray_nll_terms(likelihood.grid_logits(lg), obs, cfg.guidance.reduction)
+        torch.autograd.grad((terms["occupancy"] + cfg.guidance.lambda_f * terms["free"]).sum(), lg)
 
     out = {"unguided_s": _median_time(unguided_step, repeats), "guided_s": _median_time(guided_step, repeats),
            "floor_s": _median_time(floor, repeats), "energy_s": _median_time(energy_only, repeats)}
@@ -141,32 +149,32 @@ def batching_bound(step: dict, peak: float) -> dict:
     return {"matmul_peak_gflop_per_s": peak, "best_possible_gain": per_object_floor / (one["guided_s"] / int(sizes[0]))}
 
 
-def ray_build(render_entry: Path, resolution: int) -> dict:
-    """Building RayObservations for one object at high observability (5 views, 256 x 256 depth)."""
-    data = render_observations.load(render_entry)
-    from stages.observations import from_views
-
-    rays = from_views(data["depth"], data["cameras"], data["levels"]["high"])
-    seconds = _median_time(lambda: RayObservations.from_points(rays.origins, rays.points, resolution), 3)
-    return {"build_s": seconds, "per_s": 1.0 / seconds, "rays": len(rays)}
+def ray_build(experiment: Experiment, inputs) -> dict:
+    """Building the configured likelihood's observations of one object (the level's views)."""
+    likelihood, resolution = likelihood_of(experiment.cfg.guidance), experiment.context.backbone.grid_resolution
+    rays = likelihood_rays(inputs[0].rays)
+    seconds = _median_time(lambda: likelihood.observe(rays, resolution), 3)
+    return {"build_s": seconds, "per_s": 1.0 / seconds, "rays": int(rays.points.shape[0])}
 
 
-def score_cost(runner: Runner, render_entries: list[Path], inputs) -> dict:
+def score_cost(experiment: Experiment, inputs) -> dict:
     """Scoring time per object (prior samples of the first objects), with its breakdown; the GT's
-    novel views come from the render stage, as in the pipeline."""
-    cfg, bb = runner.cfg, runner.backbone
-    latents, _ = sample(bb, OmegaConf.create(PRIOR_METHOD), OmegaConf.merge(cfg.sampler, {"steps": 10}), cfg.guidance, inputs, 0, False)
+    novel views come from the novel-views stage, as in the pipeline."""
+    cfg, bb = experiment.cfg, experiment.context.backbone
+    prior = instantiate(method_config(cfg.summary.baseline))
+    latents, _ = prior.sample(bb, inputs, OmegaConf.merge(cfg, {"sampler": {"steps": 10}}), False)
     with torch.no_grad():
         logits = bb.decode_logits(latents).numpy()
-    perceptual = _perceptual(cfg.score.perceptual.net, cfg.score.perceptual.fallback_net)
+    perceptual = perceptual_metric(experiment.context)
     parts: dict[str, list[float]] = {}
     totals = []
-    for entry, lg in zip(render_entries, logits):
-        data = render_observations.load(entry)
+    ex = experiment.executor
+    for i, lg in enumerate(logits):
+        views, novel = ex.artifact(RENDER, i), ex.artifact(NOVEL, i)
         start = time.perf_counter()
-        res = score_object(logits_to_mesh(lg), load_mesh(data["gt_path"]), data["novel"]["high"], num_points=cfg.score.num_points,
+        res = score_object(logits_to_mesh(lg), load_mesh(views.gt_path), novel.cameras, num_points=cfg.score.num_points,
                            icp=OmegaConf.to_container(cfg.score.icp), chamfer=OmegaConf.to_container(cfg.score.chamfer),
-                           perceptual=perceptual, figure_cameras=None, gt_views=data["novel_gt"]["high"])
+                           perceptual=perceptual, figure_cameras=None, gt_views=novel.gt_views)
         totals.append(time.perf_counter() - start)
         for k, v in res.metrics.items():
             if k.startswith("time_"):
@@ -175,17 +183,16 @@ def score_cost(runner: Runner, render_entries: list[Path], inputs) -> dict:
             "perceptual": perceptual.describe()}
 
 
-def method_costs(runner: Runner, inputs, steps: int) -> dict:
+def method_costs(experiment: Experiment, inputs, steps: int, names: list[str]) -> dict:
     """Seconds per object of each method for a batch of ``len(inputs)`` objects."""
-    cfg = runner.cfg
+    cfg = OmegaConf.merge(experiment.cfg, {"sampler": {"steps": steps}})
     out = {}
-    for name in ("prior", "spacecontrol", "mv", "ours", "ours_mv"):
-        method = OmegaConf.load(Path(_config.CONF_DIR) / "method" / f"{name}.yaml")
-        sampler = OmegaConf.merge(cfg.sampler, {"steps": steps})
+    for name in names:
+        method = instantiate(method_config(name))
         start = time.perf_counter()
-        sample(runner.backbone, method, sampler, cfg.guidance, inputs, cfg.backbone.attention_layer, False)
-        out[name] = {"per_object_s": (time.perf_counter() - start) / len(inputs), "steps": steps if name != "spacecontrol" else
-                     int(method.steps) - int(method.start_index)}
+        method.sample(experiment.context.backbone, inputs, cfg, False)
+        out[name] = {"per_object_s": (time.perf_counter() - start) / len(inputs),
+                     "steps": steps if method.uses_steps() else int(method.steps) - int(method.start_index)}
     return out
 
 
@@ -220,23 +227,25 @@ def to_markdown(result: dict) -> str:
 def main(cfg: DictConfig) -> None:
     """Run every measurement and write the report."""
     torch.set_num_threads(cfg.threads)
-    runner = Runner(cfg)
-    _, render_entries = runner.render()
-    entries = {o.entry: e for o, e in zip(runner.objects, render_entries)}
-    subset = runner.objects[: cfg.bench.objects]
-    inputs = runner._inputs(entries, subset, multiview=True)
+    experiment = Experiment(cfg, progress=False, graph=observation_graph())
+    ex = experiment.executor
+    ex.run()
+    bb = experiment.context.backbone
+    subset = experiment.objects[: cfg.bench.objects]
+    inputs = [object_inputs(cfg, o.object_id, ex.artifact(RENDER, i), bb, cfg.observability.num_views, True)
+              for i, o in enumerate(subset)]
     result = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
                          f"{cfg.threads} threads", "step": {}}
     for b in cfg.bench.batches:
-        result["step"][str(b)] = step_costs(runner, inputs, b, cfg.bench.repeats)
+        result["step"][str(b)] = step_costs(experiment, inputs, b, cfg.bench.repeats)
     big = result["step"][str(max(cfg.bench.batches))]
     result["energy_share"] = big["energy_s"] / big["guided_s"]
     one = result["step"][str(min(cfg.bench.batches))]
     result["batching_gain"] = (big["guided_s"] / max(cfg.bench.batches)) / one["guided_s"]
     result["batching_bound"] = batching_bound(result["step"], matmul_peak_gflop_per_s())
-    result["rays"] = ray_build(render_entries[0], runner.backbone.grid_resolution)
-    result["score"] = score_cost(runner, render_entries[: cfg.bench.objects], inputs)
-    result["methods"] = method_costs(runner, inputs, cfg.bench.method_steps)
+    result["rays"] = ray_build(experiment, inputs)
+    result["score"] = score_cost(experiment, inputs)
+    result["methods"] = method_costs(experiment, inputs, cfg.bench.method_steps, list(cfg.bench.methods))
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     out = Path(cfg.paths.outputs) / "bench"
     out.mkdir(parents=True, exist_ok=True)

@@ -47,11 +47,6 @@ _HASH_CHUNK = 1 << 20
 _held_locks = threading.local()
 
 
-def repo_root() -> Path:
-    """The repository root (the folder that holds the `pipeline` package); outputs/ lives there."""
-    return Path(__file__).resolve().parent.parent
-
-
 def pid_alive(pid: int) -> bool:
     """Whether a process with this id exists on this host (a reused pid reads as alive)."""
     try:
@@ -284,9 +279,9 @@ def _flock(path: Path) -> Iterator[None]:
 class Cache:
     """Per-object, per-stage artifact entries under one root folder (see the module docstring)."""
 
-    def __init__(self, root: str | os.PathLike[str] | None = None) -> None:
-        """Root the cache at `root`, by default `<repo>/outputs/cache`."""
-        self.root = Path(root).absolute() if root is not None else repo_root() / "outputs" / "cache"
+    def __init__(self, root: str | os.PathLike[str]) -> None:
+        """Root the cache at `root` (the config's paths.cache)."""
+        self.root = Path(root).absolute()
 
     def key_dir(self, stage_name: str, key: str) -> Path:
         """The folder holding every object's entry of one stage key."""

@@ -96,7 +96,8 @@ class MlflowSweepCallback(Callback):
 
     def _start_parent(self, config: DictConfig) -> JobRun:
         """Start the parent run, write PARENT_RUN_FILE into the sweep dir and set PARENT_RUN_ENV."""
-        uri = resolve_tracking_uri(OmegaConf.select(config, "tracking.uri", default=None))
+        uri = resolve_tracking_uri(OmegaConf.select(config, "tracking.uri", default=None),
+                                   OmegaConf.select(config, "paths.outputs", default="outputs"))
         experiment = OmegaConf.select(config, "tracking.experiment", default=None) or self.experiment
         job_name = OmegaConf.select(config, "hydra.job.name", default=None) or "sweep"
         default_name = f"{job_name}-{time.strftime('%Y%m%d-%H%M%S')}"

@@ -1,100 +1,180 @@
-"""`python -m pipeline.quality`: what the shipped embedded backbone can do, measured.
+"""`python -m pipeline.quality`: what the shipped backbone and the configured guidance can do,
+measured against reference rows that bound them.
 
-Prints and writes (outputs/quality/quality.{json,md}, prior_sheet.png):
-VAE reconstruction IoU of the evaluation objects at 32^3; the prior's IoU and CD from the
-first view of high observability; and the CD of samples conditioned on shuffled images
-(another object's first view, same noise) — the image must matter.
+Prints and writes outputs/quality/quality.{json,md} (and prior_sheet.png), for the configured
+dataset, observability level and method (any override applies):
+
+- ceiling: the ground truth's occupancy encoded and decoded by the backbone's VAE (what its
+  decoder can represent at best); ``vae_iou`` is its IoU;
+- observed: the observed points voxelised, no model at all;
+- prior and ours (the configured method), scored by the pipeline itself (same objects, noise);
+- shuffled: the prior conditioned on another object's image (the image must matter);
+- gt_violation_rate: the fraction of observed rays on which the ground truth's occupancy grid
+  contradicts the configured likelihood, and the same for every likelihood of the guidance
+  group (``gt_violation_rate_by_likelihood``);
+- gt_energy_per_ray / ours_energy_per_ray: the configured likelihood's energy per ray of the
+  ground truth (its occupancy as logits +-10) and of the method's final shapes, split into
+  the occupancy and free-space parts (unweighted: lambda_f is not applied).
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import hydra
 import numpy as np
 import torch
+from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from pipeline import config as _config  # noqa: F401
 from pipeline.cache import atomic_write_json, atomic_write_text
-from pipeline.runner import PRIOR_METHOD, Runner
-from pipeline.summary import picture_sheet
-from stages import render_observations
+from pipeline.experiment import Experiment
+from pipeline.graph import BASELINE_PREFIX, METHOD_PREFIX, RENDER, method_config
+from pipeline.summary import labelled_grid
+from stages.align_score import voxel_iou
 from stages.datasets.meshing import load_mesh, occupancy_grid
 from stages.decode import logits_to_mesh
-from stages.methods.run import sample
+from stages.guidance.likelihoods import occupancy_logits
+from stages.guidance.ray_likelihood import ray_nll_terms
+from stages.inputs import level_rays, object_inputs
+from stages.methods.ours import likelihood_of, likelihood_rays
 from stages.metrics.chamfer import evaluate_geometry
+from stages.observations import voxelize_points
+from stages.seeding import noise_seed
 
 
-def vae_iou(runner: Runner, render_entries: list[Path]) -> list[float]:
-    """IoU of VAE reconstructions (posterior mean -> decoder) of each GT occupancy grid."""
-    R = runner.backbone.grid_resolution
-    out = []
-    for entry in render_entries:
-        gt = occupancy_grid(load_mesh(entry / "gt.glb"), R)
+def _score(cfg: DictConfig, logits: np.ndarray, gt_mesh) -> tuple[float, float]:
+    """CD (the pipeline's protocol) and voxel IoU of one logit grid."""
+    s = cfg.score
+    result = evaluate_geometry(logits_to_mesh(logits, cfg.decode.threshold), gt_mesh, num_points=s.num_points,
+                               seed=cfg.seed, icp=OmegaConf.to_container(s.icp), chamfer=OmegaConf.to_container(s.chamfer))
+    return float(result.metrics["cd"]), voxel_iou(logits, gt_mesh, cfg.decode.threshold)
+
+
+def _energy(likelihood, logits: torch.Tensor, rays) -> dict[str, float]:
+    """The likelihood's per-ray energy terms of one logit grid."""
+    obs = likelihood.observe(rays, logits.shape[-1])
+    terms = ray_nll_terms(likelihood.grid_logits(logits[None].float()), obs, reduction="per_ray")
+    return {name: float(value[0]) for name, value in terms.items()}
+
+
+def reference_rows(experiment: Experiment) -> list[dict]:
+    """Per object: ceiling, observed, violation rates and energies (see the module docstring)."""
+    cfg, backbone = experiment.cfg, experiment.context.backbone
+    g = cfg.guidance
+    likelihood = likelihood_of(g)
+    others = {name: instantiate(g.likelihoods[name]) for name in g.likelihoods}
+    ex = experiment.executor
+    ours = ex.artifacts(ex.graph.node(ex.graph.results[METHOD_PREFIX]).upstream["decode"])
+    rows = []
+    for spec, views, decoded in zip(experiment.objects, experiment.executor.artifacts(RENDER), ours):
+        gt_mesh = load_mesh(views.gt_path)
+        gt = torch.from_numpy(occupancy_grid(gt_mesh, backbone.grid_resolution))
+        rays = likelihood_rays(level_rays(cfg, spec.object_id, views, noise_seed(cfg.seed, spec.object_id)))
         with torch.no_grad():
-            rec = runner.backbone.decode_logits(runner.backbone.encode_occupancy(torch.from_numpy(gt)[None].float()))[0] > 0
-        rec = rec.numpy()
-        out.append(float((rec & gt).sum() / max((rec | gt).sum(), 1)))
-    return out
+            ceiling = backbone.decode_logits(backbone.encode_occupancy(gt[None].float().to(backbone.device)))[0].cpu().numpy()
+        observed = occupancy_logits(voxelize_points(rays.points.numpy(), backbone.grid_resolution)).numpy()
+        row = {"object": spec.object_id}
+        row["ceiling_cd"], row["ceiling_iou"] = _score(cfg, ceiling, gt_mesh)
+        row["observed_cd"], row["observed_iou"] = _score(cfg, observed, gt_mesh)
+        row["gt_violation_rate"] = float(likelihood.violations(rays, gt).float().mean())
+        row["gt_violation_rate_by_likelihood"] = {n: float(lk.violations(rays, gt).float().mean()) for n, lk in others.items()}
+        row["gt_energy_per_ray"] = _energy(likelihood, occupancy_logits(gt), rays)
+        row["ours_energy_per_ray"] = _energy(likelihood, torch.from_numpy(decoded.logits), rays)
+        rows.append(row)
+    return rows
 
 
-def shuffled_cd(runner: Runner, render_entries: list[Path]) -> list[float]:
-    """CD of prior samples conditioned on the next object's first view (same noise as the prior)."""
-    cfg = runner.cfg
-    entries = {o.entry: e for o, e in zip(runner.objects, render_entries)}
-    inputs = runner._inputs(entries, runner.objects, multiview=False)
+def shuffled_cd(experiment: Experiment) -> list[float]:
+    """CD of prior samples conditioned on the next object's first view (each with its own noise)."""
+    cfg, backbone = experiment.cfg, experiment.context.backbone
+    views = experiment.executor.artifacts(RENDER)
+    inputs = [object_inputs(cfg, o.object_id, v, backbone, 1, False) for o, v in zip(experiment.objects, views)]
     shuffled = [inputs[(i + 1) % len(inputs)] for i in range(len(inputs))]
     for own, other in zip(inputs, shuffled):
         other.noise = own.noise
-    cds = []
-    bs = cfg.backbone.batch_size
+    prior = instantiate(method_config(cfg.summary.baseline))
+    cds, bs = [], cfg.backbone.batch_size
     for i in range(0, len(shuffled), bs):
-        latents, _ = sample(runner.backbone, OmegaConf.create(PRIOR_METHOD), cfg.sampler, cfg.guidance,
-                            shuffled[i:i + bs], cfg.backbone.attention_layer)
+        latents, _ = prior.sample(backbone, shuffled[i:i + bs], cfg, progress=False)
         with torch.no_grad():
-            logits = runner.backbone.decode_logits(latents).numpy()
-        for j, lg in enumerate(logits):
-            gt = load_mesh(render_entries[i + j] / "gt.glb")
-            result = evaluate_geometry(logits_to_mesh(lg), gt, num_points=cfg.score.num_points, seed=cfg.seed,
-                                       icp=OmegaConf.to_container(cfg.score.icp), chamfer=OmegaConf.to_container(cfg.score.chamfer))
-            cds.append(float(result.metrics["cd"]))
+            logits = backbone.decode_logits(latents.to(backbone.device)).cpu().numpy()
+        cds += [_score(cfg, lg, load_mesh(v.gt_path))[0] for lg, v in zip(logits, views[i:i + bs])]
     return cds
+
+
+def _mean(rows: list[dict], key: str) -> float:
+    return float(np.mean([r[key] for r in rows]))
+
+
+def _mean_parts(rows: list[dict], key: str) -> dict[str, float]:
+    return {part: float(np.mean([r[key][part] for r in rows])) for part in rows[0][key]}
+
+
+def summarise(cfg: DictConfig, outcome, refs: list[dict], shuffled: list[float]) -> dict:
+    """quality.json: means, the reference rows and per-object values."""
+    ours, prior = outcome.rows, outcome.prior_rows
+    result = {"objects": len(ours), "dataset": cfg.dataset.name, "base_seed": cfg.dataset.base_seed,
+              "observability": cfg.observability.name, "method": cfg.method.name, "likelihood": cfg.guidance.likelihood,
+              "sampler_steps": cfg.sampler.steps, "cfg_strength": cfg.sampler.cfg_strength,
+              "vae_iou": _mean(refs, "ceiling_iou"), "ceiling_cd": _mean(refs, "ceiling_cd"),
+              "ceiling_iou": _mean(refs, "ceiling_iou"), "observed_cd": _mean(refs, "observed_cd"),
+              "observed_iou": _mean(refs, "observed_iou"), "prior_cd": _mean(prior, "cd"), "prior_iou": _mean(prior, "iou"),
+              "prior_sd": _mean(prior, "sd"), "ours_cd": _mean(ours, "cd"), "ours_iou": _mean(ours, "iou"),
+              "ours_sd": _mean(ours, "sd"), "shuffled_cd": float(np.mean(shuffled)),
+              "gt_violation_rate": _mean(refs, "gt_violation_rate"),
+              "gt_violation_rate_by_likelihood": _mean_parts(refs, "gt_violation_rate_by_likelihood"),
+              "gt_energy_per_ray": _mean_parts(refs, "gt_energy_per_ray"),
+              "ours_energy_per_ray": _mean_parts(refs, "ours_energy_per_ray")}
+    result["cd_ratio_prior_over_shuffled"] = result["prior_cd"] / result["shuffled_cd"]
+    result["ours_over_ceiling_cd"] = result["ours_cd"] / result["ceiling_cd"]
+    result["ours_over_observed_cd"] = result["ours_cd"] / result["observed_cd"]
+    result["ours_worse_than_prior"] = int(sum(o["cd"] > p["cd"] for o, p in zip(ours, prior)))
+    result["per_object"] = [{**ref, "prior_cd": p["cd"], "prior_iou": p["iou"], "ours_cd": o["cd"], "ours_iou": o["iou"],
+                             "ours_sd": o["sd"], "prior_sd": p["sd"], "shuffled_cd": s}
+                            for ref, o, p, s in zip(refs, ours, prior, shuffled)]
+    return result
+
+
+def to_markdown(r: dict) -> str:
+    """The reference rows as a Markdown table, then the likelihood's consistency with the truth."""
+    head = (f"{r['objects']} objects of {r['dataset']} (base_seed {r['base_seed']}), {r['observability']} observability, "
+            f"method {r['method']}, likelihood {r['likelihood']}, {r['sampler_steps']} steps\n\n")
+    rows = [("latent ceiling (GT encoded and decoded)", r["ceiling_cd"], r["ceiling_iou"]),
+            ("observed points voxelised", r["observed_cd"], r["observed_iou"]),
+            ("prior", r["prior_cd"], r["prior_iou"]), (f"{r['method']}", r["ours_cd"], r["ours_iou"])]
+    table = "| row | CD x1e3 | IoU |\n|---|---|---|\n" + "".join(f"| {n} | {cd:.2f} | {iou:.3f} |\n" for n, cd, iou in rows)
+    gt, ours = r["gt_energy_per_ray"], r["ours_energy_per_ray"]
+    rates = ", ".join(f"{n} {v:.4f}" for n, v in r["gt_violation_rate_by_likelihood"].items())
+    return (head + table + "\n"
+            f"- {r['method']} / ceiling CD: {r['ours_over_ceiling_cd']:.2f}; {r['method']} / observed CD: "
+            f"{r['ours_over_observed_cd']:.2f}; objects where {r['method']} is worse than the prior: "
+            f"{r['ours_worse_than_prior']} of {r['objects']}\n"
+            f"- rays on which the ground truth violates the likelihood: {r['gt_violation_rate']:.4f} ({rates})\n"
+            f"- energy per ray, occupancy / free: ground truth {gt['occupancy']:.3f} / {gt['free']:.3f}, "
+            f"{r['method']} {ours['occupancy']:.3f} / {ours['free']:.3f}\n"
+            f"- VAE IoU {r['vae_iou']:.3f}; prior CD / shuffled-image CD {r['cd_ratio_prior_over_shuffled']:.3f} "
+            f"(shuffled CD {r['shuffled_cd']:.2f})\n")
 
 
 @hydra.main(config_path="../conf", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    """Measure and report the shipped backbone's quality."""
+    """Measure and report."""
     torch.set_num_threads(cfg.threads)
-    cfg.method = OmegaConf.create(PRIOR_METHOD)
-    runner = Runner(cfg)
-    _, render_entries = runner.render()
-    outcome = runner.run()
-    rows = outcome.prior_rows
-    vae = vae_iou(runner, render_entries)
-    shuffled = shuffled_cd(runner, render_entries)
-    prior_cd = [r["cd"] for r in rows]
-    result = {"objects": len(rows), "vae_iou": float(np.mean(vae)), "prior_iou": float(np.mean([r["iou"] for r in rows])),
-              "prior_cd": float(np.mean(prior_cd)), "shuffled_cd": float(np.mean(shuffled)),
-              "cd_ratio_prior_over_shuffled": float(np.mean(prior_cd) / np.mean(shuffled)),
-              "sampler_steps": cfg.sampler.steps, "cfg_strength": cfg.sampler.cfg_strength,
-              "per_object": [{"object": r["object"], "vae_iou": v, "prior_iou": r["iou"], "prior_cd": r["cd"], "shuffled_cd": s}
-                             for r, v, s in zip(rows, vae, shuffled)]}
+    cfg.summary.prior_baseline = True
+    experiment = Experiment(cfg)
+    outcome = experiment.run()
+    result = summarise(cfg, outcome, reference_rows(experiment), shuffled_cd(experiment))
     out = Path(cfg.paths.outputs) / "quality"
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "quality.json", result)
-    md = ("| metric | value | target |\n|---|---|---|\n"
-          f"| VAE reconstruction IoU (32^3) | {result['vae_iou']:.3f} | >= 0.90 |\n"
-          f"| prior IoU (view 0 of high) | {result['prior_iou']:.3f} | >= 0.45 |\n"
-          f"| prior CD x1e3 | {result['prior_cd']:.2f} | |\n"
-          f"| shuffled-image CD x1e3 | {result['shuffled_cd']:.2f} | |\n"
-          f"| prior CD / shuffled CD | {result['cd_ratio_prior_over_shuffled']:.3f} | <= 0.5 |\n")
+    md = to_markdown(result)
     atomic_write_text(out / "quality.md", md)
-    score_key = outcome.keys["align_score_prior"]
-    sheet = picture_sheet([runner.cache.entry_dir("align_score", score_key, o.entry) / "novel_views.png" for o in runner.objects],
-                          out / "prior_sheet.png")
+    run = experiment.executor.runs[experiment.graph.results[BASELINE_PREFIX]]
+    labels = [f"{o.object_id}   CD {row['cd']:.2f}" for o, row in zip(experiment.objects, outcome.prior_rows)]
+    labelled_grid([e / "novel_views.png" for e in run.entries], labels, out / "prior_sheet")
     print(md)
-    print(f"written to {out} (prior sheet: {sheet})")
+    print(f"written to {out}")
 
 
 if __name__ == "__main__":

@@ -13,25 +13,19 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import hydra
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
-from pipeline import config as _config  # noqa: F401  (registers ${repo_root:})
 from pipeline.cache import atomic_write_text
+from pipeline.config import CONF_DIR
 
-TABLE2_ROWS = [("1_baseline", "Baseline ($\\lambda_g=1, \\lambda_f=1$, steps=50)", "Baseline (λg=1, λf=1, steps=50)", 15.1, 0.341),
-               ("2_lambda_g4", "(+) $\\lambda_g = 4$", "(+) λg = 4", 4.01, 0.287),
-               ("3_lambda_f2", "(+) $\\lambda_f = 2$", "(+) λf = 2", 3.54, 0.275),
-               ("4_steps200", "(+) Increase steps to 200", "(+) Increase steps to 200", 0.98, 0.228),
-               ("5_cooldown", "(+) Guidance weight cooldown", "(+) Guidance weight cooldown", 1.45, 0.220)]
-TABLE1_METHODS = [("prior", "Prior (SAM 3D role)"), ("matching_cond", "+ matching 3D cond."), ("mv", "MV-SAM3D"),
-                  ("mv_matching_cond", "+ matching 3D cond."), ("spacecontrol", "SpaceControl"), ("ours", "Ours"),
-                  ("ours_mv", "Ours + MV")]
-LEVELS = ("low", "medium", "high")
 LOWER_IS_BETTER = {"cd": True, "sd": True, "perceptual": True, "iou": False}
-CAPTION = ("CD: squared Chamfer distance (sum of both directions) x 1e3; SD: mean unsquared ground-truth-to-prediction "
-           "distance x 1e3; both after independent [-1, 1] normalisation and ICP, 30,000 surface samples. "
-           "IoU: voxel IoU at the backbone's grid in the canonical frame. Perceptual: {perceptual} over 8 novel views "
-           ">= 30 degrees from every source view. Embedded backbone and benchmark unless stated.")
+CAPTION_PARAMS = ("score.num_points", "render.novel_views", "render.novel_min_angle")
+
+
+def levels() -> list[str]:
+    """Observability levels in increasing number of views (the observability group's options)."""
+    options = [OmegaConf.load(p) for p in sorted((CONF_DIR / "observability").glob("*.yaml"))]
+    return [o.name for o in sorted(options, key=lambda o: o.num_views)]
 
 
 @dataclass
@@ -99,30 +93,31 @@ def _tex_cell(cell: Cell, best: float | None) -> str:
     return f"\\textbf{{{text}}}" if best is not None and cell.value == best else text
 
 
-def table2(frame, perceptual: str) -> dict:
-    """Rows of the paper's Table 2 with the paper's numbers alongside."""
+def table2(frame, perceptual: str, spec: DictConfig) -> dict:
+    """Rows of the paper's Table 2 (``spec.rows``) with the paper's numbers alongside."""
     rows = []
-    for row_id, tex_label, md_label, paper_cd, paper_lpips in TABLE2_ROWS:
-        run = _pick(frame, ablation_row=row_id)
-        rows.append({"label": md_label, "tex": tex_label, "cells": _values(run, perceptual),
-                     "paper": {"cd": paper_cd, "lpips": paper_lpips}, "found": run is not None})
+    for row in spec.rows:
+        run = _pick(frame, ablation_row=row.id)
+        rows.append({"label": row.md, "tex": row.tex, "cells": _values(run, perceptual),
+                     "paper": {"cd": row.paper_cd, "lpips": row.paper_lpips}, "found": run is not None})
     return {"rows": rows, "metrics": ["cd", "sd", "perceptual", "iou"]}
 
 
-def table1(frame, perceptual: str) -> dict:
-    """Methods x observability; the single-view prior only at low observability (as the paper)."""
-    rows = []
-    for method, label in TABLE1_METHODS:
+def table1(frame, perceptual: str, spec: DictConfig) -> dict:
+    """Methods x observability levels; the single-view prior at one level only (as the paper)."""
+    rows, level_names = [], levels()
+    for method in spec.methods:
         cells = {}
-        for level in LEVELS:
-            run = None if method == "prior" and level != "low" else _pick(frame, **{"method.name": method, "observability.name": level})
+        for level in level_names:
+            skip = method.name == "prior" and level != spec.single_view_only_at
+            run = None if skip else _pick(frame, **{"method.name": method.name, "observability.name": level})
             for k, c in _values(run, perceptual).items():
                 cells[f"{level}.{k}"] = c
-        rows.append({"label": label, "tex": label, "cells": cells, "found": True})
-    return {"rows": rows, "metrics": [f"{lv}.{k}" for lv in LEVELS for k in ("cd", "sd", "perceptual")]}
+        rows.append({"label": method.label, "tex": method.label, "cells": cells, "found": True})
+    return {"rows": rows, "metrics": [f"{lv}.{k}" for lv in level_names for k in ("cd", "sd", "perceptual")]}
 
 
-def sweep_table(frame, perceptual: str) -> dict:
+def sweep_table(frame, perceptual: str, spec: DictConfig | None = None) -> dict:
     """Any sweep: one row per distinct combination of the swept knobs (latest run each)."""
     param_cols = [c for c in frame.columns if c.startswith("params.") and frame[c].nunique(dropna=True) > 1]
     rows, seen = [], set()
@@ -165,7 +160,7 @@ def to_markdown(name: str, table: dict, perceptual_name: str) -> str:
         if paper:
             cells += [str(r["paper"]["cd"]), str(r["paper"]["lpips"])]
         lines.append("| " + " | ".join([r["label"]] + cells) + " |")
-    lines += ["", CAPTION.format(perceptual=perceptual_name)]
+    lines += ["", table.get("caption", "")]
     return "\n".join(lines) + "\n"
 
 
@@ -176,7 +171,7 @@ def to_latex(name: str, table: dict, perceptual_name: str) -> str:
     head = " & ".join(_header(m, perceptual_name).replace("_", "\\_").replace("↓", "$\\downarrow$").replace("↑", "$\\uparrow$")
                       for m in metrics)
     body = [" & ".join([r["tex"]] + [_tex_cell(r["cells"][m], best[m]) for m in metrics]) + " \\\\" for r in table["rows"]]
-    caption = CAPTION.format(perceptual=perceptual_name).replace("_", "\\_").replace(">=", "$\\geq$")
+    caption = table.get("caption", "").replace("_", "\\_").replace(">=", "$\\geq$")
     return "\n".join(["\\begin{table}[t]", "\\centering", f"\\caption{{{name}: {caption}}}",
                       f"\\begin{{tabular}}{{l{'c' * len(metrics)}}}", "\\toprule", f"Row & {head} \\\\", "\\midrule",
                       *body, "\\bottomrule", "\\end{tabular}", "\\end{table}"]) + "\n"
@@ -220,8 +215,18 @@ def plot(table: dict, perceptual_name: str, path: Path) -> None:
     tmp.replace(path)
 
 
-def build(table_name: str, uri: str, experiment: str) -> tuple[dict, str]:
-    """The table structure and the perceptual metric's display name."""
+def caption(template: str, frame, perceptual_name: str) -> str:
+    """The caption filled with the runs' own settings ("mixed" where runs differ)."""
+    values = {}
+    for key in CAPTION_PARAMS:
+        column = frame.get(f"params.{key}")
+        found = sorted(set(column.dropna())) if column is not None else []
+        values[key.split(".")[-1]] = found[0] if len(found) == 1 else ("mixed" if found else "unrecorded")
+    return template.format(perceptual=perceptual_name, **values)
+
+
+def build(table_name: str, uri: str, experiment: str, cfg: DictConfig) -> tuple[dict, str]:
+    """The table structure (with its caption) and the perceptual metric's display name."""
     frame = latest_runs(uri, experiment)
     if frame.empty:
         raise SystemExit(f"no finished runs in MLflow experiment '{experiment}' at {uri}; run the sweep first "
@@ -229,7 +234,9 @@ def build(table_name: str, uri: str, experiment: str) -> tuple[dict, str]:
     col = perceptual_column(frame)
     name = col.split(".", 1)[1]
     builder = {"table2": table2, "table1": table1}.get(table_name, sweep_table)
-    return builder(frame, col), name
+    table = builder(frame, col, cfg.tables.get(table_name))
+    table["caption"] = caption(cfg.caption, frame, name)
+    return table, name
 
 
 def write_all(table_name: str, table: dict, perceptual_name: str, out_dir: Path, stem: str | None = None) -> str:
@@ -249,9 +256,9 @@ def main(cfg: DictConfig) -> None:
     """Regenerate one table from MLflow and print it."""
     from pipeline.tracking import resolve_tracking_uri
 
-    uri = resolve_tracking_uri(cfg.tracking.uri)
+    uri = resolve_tracking_uri(cfg.tracking.uri, cfg.paths.outputs)
     experiment = cfg.experiment or (cfg.table if cfg.table in ("table1", "table2") else f"ablation_{cfg.table}")
-    table, perceptual = build(cfg.table, uri, experiment)
+    table, perceptual = build(cfg.table, uri, experiment, cfg)
     stem = cfg.experiment or cfg.table
     md = write_all(cfg.table, table, perceptual, Path(cfg.paths.tables), stem)
     print(md)

@@ -2,6 +2,20 @@
 
 A stage's cache key is derived only from what it declares here (see `pipeline.cache.stage_key`),
 so the declaration is the single place that decides when an artifact is reused.
+
+The stage protocol. Every stage module under `stages/` exports the same three things, and the
+generic executor (`pipeline.executor`) needs nothing else:
+
+    STAGE: Stage                       the declaration (or `stage(cfg) -> Stage` when what the
+                                       stage reads depends on a component, e.g. the method)
+    compute(ctx, objects, upstream, out_dirs) -> None
+                                       write each object's declared files into its out_dir;
+                                       `upstream` maps each name in `needs` to the loaded
+                                       artifacts of those objects, in order
+    load(entry: Path) -> artifact      read one object's entry back as a typed artifact
+
+Optionally `run_figures(artifacts, out_dir) -> list[Path]` draws figures of a whole run (the
+tracking logs them next to the per-object sheets of `Stage.figures`).
 """
 
 from __future__ import annotations
@@ -34,6 +48,10 @@ class Stage:
         needs: names of the upstream stages whose keys enter this stage's key.
         writes: relative file names every per-object cache entry must contain.
         doc: one line for humans (summaries, --help).
+        batch: config key holding how many objects one `compute` call may take (None: one).
+            It never enters the key: batching must not change what is computed.
+        figures: per-object PNG files the stage may write (a subset of what it writes, not
+            required); the tracking logs them as labelled sheets.
     """
 
     name: str
@@ -42,10 +60,12 @@ class Stage:
     needs: tuple[str, ...] = ()
     writes: tuple[str, ...] = ()
     doc: str = ""
+    batch: str | None = None
+    figures: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         """Coerce lists to tuples and refuse declarations that would make keys ambiguous."""
-        for field in ("reads", "needs", "writes"):
+        for field in ("reads", "needs", "writes", "figures"):
             object.__setattr__(self, field, tuple(getattr(self, field)))
         if not _NAME_RE.match(self.name):
             raise ValueError(f"stage name {self.name!r} is not an identifier")
@@ -59,8 +79,10 @@ class Stage:
         for dep in self.needs:
             if not _NAME_RE.match(dep) or dep == self.name:
                 raise ValueError(f"stage {self.name}: bad upstream stage name {dep!r}")
-        for file_name in self.writes:
+        for file_name in (*self.writes, *self.figures):
             _check_relative_file(self.name, file_name)
+        if self.batch is not None:
+            _check_read_key(self.name, self.batch)
 
 
 def _check_unique(stage: str, field: str, values: tuple[str, ...]) -> None:

@@ -1,4 +1,4 @@
-"""Aggregating per-object metrics and writing the run's tables and picture sheet."""
+"""Aggregating per-object metrics, the run's tables and its labelled picture sheets."""
 from __future__ import annotations
 
 import csv
@@ -7,8 +7,10 @@ import math
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
+from PIL import Image, ImageDraw, ImageFont
 
+MAX_SHEET_SIDE = 4096
+LABEL_HEIGHT = 26
 HEADLINE = ("cd", "sd", "iou", "fscore_0.01", "fscore_0.05", "lpips", "stlpips_vgg", "stlpips_alex", "psnr", "ssim")
 
 
@@ -35,48 +37,34 @@ def per_object_csv(rows: list[dict]) -> str:
     return buf.getvalue()
 
 
-def picture_sheet(paths: list[Path], out: Path, max_width: int = 2048) -> Path | None:
-    """Stack per-object images (same width after resizing) into one PNG."""
-    images = [Image.open(p).convert("RGB") for p in paths if p.is_file()]
-    if not images:
-        return None
-    width = min(max_width, max(im.width for im in images))
-    resized = [im.resize((width, max(1, round(im.height * width / im.width)))) for im in images]
-    sheet = Image.new("RGB", (width, sum(im.height for im in resized)), "white")
-    y = 0
-    for im in resized:
-        sheet.paste(im, (0, y))
-        y += im.height
-    sheet.save(out)
-    return out
-
-
-def trace_plot(traces: list[dict], out: Path) -> Path | None:
-    """Guidance at work: mean energy terms and gradient / velocity norms against t (one line per object)."""
-    traces = [t for t in traces if t.get("t")]
-    if not traces:
-        return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.5))
-    for tr in traces:
-        axes[0].plot(tr["t"], tr["occupancy"], color="tab:blue", alpha=0.4)
-        axes[0].plot(tr["t"], tr["free"], color="tab:red", alpha=0.4)
-        axes[1].plot(tr["t"], np.asarray(tr["grad_norm"]) * np.asarray(tr["weight"]), color="tab:green", alpha=0.4)
-        axes[2].plot(tr["t"], tr["velocity_norm"], color="tab:gray", alpha=0.4)
-    axes[0].set_title("energy terms (blue occupancy, red free space)")
-    axes[1].set_title("|lambda_g(t) grad J|")
-    axes[2].set_title("|v|")
-    for ax in axes:
-        ax.set_xlabel("t (0 noise, 1 data)")
-    axes[0].set_yscale("log")
-    fig.tight_layout()
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-    return out
+def labelled_grid(images: list[Path], labels: list[str], out_stem: Path, max_side: int = MAX_SHEET_SIDE,
+                  max_cell_width: int = 1536) -> list[Path]:
+    """Per-object images as grid pages with each cell's label under it, at most ``max_side``
+    pixels a side: ``<out_stem>.png``, then ``<out_stem>_p2.png``, ... Missing images are
+    skipped; returns the pages written (none when no image exists)."""
+    cells = [(Image.open(p).convert("RGB"), label) for p, label in zip(images, labels) if p.is_file()]
+    if not cells:
+        return []
+    width = min(max_cell_width, max_side, max(im.width for im, _ in cells))
+    font = ImageFont.load_default(size=18)
+    resized = [(im.resize((width, max(1, round(im.height * width / im.width)))), label) for im, label in cells]
+    cell_h = min(max(im.height for im, _ in resized) + LABEL_HEIGHT, max_side)
+    cols, rows = max(1, max_side // width), max(1, max_side // cell_h)
+    per_page = cols * rows
+    pages: list[Path] = []
+    for start in range(0, len(resized), per_page):
+        chunk = resized[start:start + per_page]
+        used_cols = min(cols, len(chunk))
+        page = Image.new("RGB", (used_cols * width, -(-len(chunk) // used_cols) * cell_h), "white")
+        draw = ImageDraw.Draw(page)
+        for k, (im, label) in enumerate(chunk):
+            x, y = (k % used_cols) * width, (k // used_cols) * cell_h
+            page.paste(im.crop((0, 0, width, min(im.height, cell_h - LABEL_HEIGHT))), (x, y))
+            draw.text((x + 6, y + cell_h - LABEL_HEIGHT + 3), label, fill="black", font=font)
+        path = out_stem.with_name(out_stem.name + (f"_p{len(pages) + 1}" if pages else "") + ".png")
+        page.save(path)
+        pages.append(path)
+    return pages
 
 
 def format_summary(metrics: dict[str, float], note: str) -> str:

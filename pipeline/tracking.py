@@ -26,7 +26,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import TYPE_CHECKING, Any, TypeVar
 
-from pipeline.cache import atomic_write_json, pid_alive, repo_root
+from pipeline.cache import atomic_write_json, pid_alive
 
 if TYPE_CHECKING:
     import pandas
@@ -48,11 +48,11 @@ _log = logging.getLogger(__name__)
 T = TypeVar("T")
 
 
-def default_tracking_uri() -> str:
-    """`sqlite:///<repo>/outputs/mlflow.db`, creating outputs/ if needed."""
-    outputs = repo_root() / "outputs"
-    outputs.mkdir(parents=True, exist_ok=True)
-    return f"{_SQLITE_PREFIX}{outputs / 'mlflow.db'}"
+def default_tracking_uri(outputs: str | os.PathLike[str]) -> str:
+    """`sqlite:///<outputs>/mlflow.db` (the run's paths.outputs), creating the folder if needed."""
+    folder = Path(outputs).absolute()
+    folder.mkdir(parents=True, exist_ok=True)
+    return f"{_SQLITE_PREFIX}{folder / 'mlflow.db'}"
 
 
 def _sqlite_path(uri: str) -> Path | None:
@@ -62,8 +62,9 @@ def _sqlite_path(uri: str) -> Path | None:
     return Path(uri[len(_SQLITE_PREFIX) :].split("?", 1)[0]).absolute()
 
 
-def resolve_tracking_uri(configured: str | None = None) -> str:
-    """The URI to log to: a non-empty configured value, else $MLFLOW_TRACKING_URI, else the default.
+def resolve_tracking_uri(configured: str | None, outputs: str | os.PathLike[str]) -> str:
+    """The URI to log to: a non-empty configured value, else $MLFLOW_TRACKING_URI, else the
+    SQLite store in the run's outputs folder (paths.outputs).
 
     A relative sqlite path is made absolute (jobs and the launcher must hit the same file whatever
     their working directory). MLFLOW_ALLOW_FILE_STORE is set only when a file: URI is asked for,
@@ -79,7 +80,7 @@ def resolve_tracking_uri(configured: str | None = None) -> str:
         if path is not None and "?" not in uri:
             uri = f"{_SQLITE_PREFIX}{path}"
         return uri
-    return default_tracking_uri()
+    return default_tracking_uri(outputs)
 
 
 def _is_lock_error(exc: BaseException) -> bool:

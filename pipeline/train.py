@@ -16,12 +16,13 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from pipeline import config as _config  # noqa: F401  (registers ${repo_root:})
+
 from stages.backbones.tiny.backbone import DEFAULT_WEIGHTS, TinyBackbone, save_weights
 from stages.backbones.tiny.model import DECODER_FIELDS, TinyConfig
 from stages.backbones.tiny.train import (DATA_VERSION, TrainSettings, ViewSettings, build_training_set, encode_all,
                                           load_vae, settings_dict, train_flow, train_vae)
 
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _logger(cfg: DictConfig):
@@ -29,7 +30,7 @@ def _logger(cfg: DictConfig):
         return lambda metrics, step: None, None
     from pipeline.tracking import JobRun, resolve_tracking_uri
 
-    run = JobRun(resolve_tracking_uri(cfg.tracking.uri), "train_tiny", f"train_seed{cfg.train.seed}",
+    run = JobRun(resolve_tracking_uri(cfg.tracking.uri, cfg.paths.outputs), "train_tiny", f"train_seed{cfg.train.seed}",
                  params=OmegaConf.to_container(cfg.train, resolve=True), tags={"obsguide.kind": "train"}, parent_run_id=None)
     return run.log_metrics, run
 
@@ -45,7 +46,7 @@ def main(cfg: DictConfig) -> None:
     log, run = _logger(cfg)
     ctx = run if run is not None else _Null()
     with ctx:
-        data_path = (REPO / "outputs" / "train_data" /
+        data_path = (Path(cfg.paths.outputs) / "train_data" /
                      f"train_n{settings.n_objects}_v{settings.views_per_object}_m{settings.mesh_resolution}_d{DATA_VERSION}.npz")
         data = build_training_set(settings, model, views, data_path)
         grids = np.unpackbits(data["occ"], axis=1)[:, : model.grid ** 3]

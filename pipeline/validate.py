@@ -1,57 +1,102 @@
-"""Config validation that runs before any work: bad values fail with the key's name."""
+"""Config validation that runs before any work: a bad value fails with its key's name.
+
+What the components accept is checked by building them (a method, a schedule, a likelihood
+refuses its own bad fields); the rest are the run's plain knobs.
+"""
 from __future__ import annotations
 
-from omegaconf import DictConfig
+import math
+from typing import Any
 
-from stages.guidance.schedules import SCHEDULES
+from hydra.errors import InstantiationException
+from hydra.utils import instantiate
+from omegaconf import DictConfig, ListConfig, OmegaConf
 
-REDUCTIONS = ("sum", "mean", "per_ray")
-TERMS = ("both", "occupancy", "free")
-METHOD_INITS = ("noise", "latent")
+from stages.guidance.ray_likelihood import REDUCTIONS, TERMS
+
+OBSERVATION_SOURCES = ("rendered", "files")
+MIN_INTEGERS = (("sampler.steps", 1), ("backbone.batch_size", 1), ("score.num_points", 100),
+                ("observability.num_views", 1), ("render.max_views", 1), ("render.pixel_stride", 1),
+                ("render.novel_views", 1), ("decode.upsample", 1), ("seed", 0), ("threads", 1))
+NON_NEGATIVE = ("guidance.lambda_g", "guidance.lambda_f", "guidance.lambda_v", "sampler.cfg_strength",
+                "render.depth_noise", "guidance.posterior_max")
 
 
 class ConfigError(ValueError):
     """A config value that cannot be used; the message names the key."""
 
 
-def _require(ok: bool, key: str, value, expectation: str) -> None:
+def _require(ok: bool, key: str, value: Any, expectation: str) -> None:
     if not ok:
         raise ConfigError(f"{key}={value!r}: {expectation}")
 
 
-def _number(cfg: DictConfig, key: str, minimum: float = 0.0, integer: bool = False) -> None:
+def _value(cfg: DictConfig, key: str) -> Any:
     value = cfg
     for part in key.split("."):
         value = value[part]
+    return value
+
+
+def _number(cfg: DictConfig, key: str, minimum: float = 0.0, integer: bool = False) -> None:
+    value = _value(cfg, key)
     kind = int if integer else (int, float)
     _require(isinstance(value, kind) and not isinstance(value, bool), key, value,
              f"must be {'an integer' if integer else 'a number'}")
     _require(value >= minimum, key, value, f"must be >= {minimum}")
 
 
+def finite_floats(node: Any, prefix: str = "") -> None:
+    """Refuse inf and NaN anywhere in the config (no knob of this project means anything then)."""
+    if isinstance(node, (DictConfig, ListConfig)):
+        node = OmegaConf.to_container(node, resolve=True, throw_on_missing=False)
+    if isinstance(node, dict):
+        for key, value in node.items():
+            finite_floats(value, f"{prefix}{key}.")
+    elif isinstance(node, list):
+        for i, value in enumerate(node):
+            finite_floats(value, f"{prefix}{i}.")
+    elif isinstance(node, float) and not math.isfinite(node):
+        raise ConfigError(f"{prefix[:-1]}={node!r}: must be a finite number")
+
+
+def component(cfg: DictConfig, key: str) -> Any:
+    """Build the component configured at ``key`` (``_target_``), its own checks naming the key."""
+    try:
+        return instantiate(_value(cfg, key))
+    except InstantiationException as exc:
+        cause = exc.__cause__ or exc
+        raise ConfigError(f"{key}: {cause}") from exc
+
+
+def _named(cfg: DictConfig, choice: str, table: str) -> Any:
+    """The component a name key picks from its table (e.g. guidance.schedule in guidance.schedules)."""
+    name, options = _value(cfg, choice), _value(cfg, table)
+    _require(name in options, choice, name, f"must be one of {tuple(options)}")
+    return component(cfg, f"{table}.{name}")
+
+
 def validate(cfg: DictConfig) -> None:
     """Raise ConfigError naming the first bad key."""
-    for key in ("guidance.lambda_g", "guidance.lambda_f", "guidance.lambda_v", "sampler.cfg_strength",
-                "render.depth_noise", "guidance.posterior_max"):
+    finite_floats(cfg)
+    for key in NON_NEGATIVE:
         _number(cfg, key)
-    for key, low in (("sampler.steps", 1), ("backbone.batch_size", 1), ("score.num_points", 100),
-                     ("observability.num_views", 1), ("render.max_views", 1), ("render.pixel_stride", 1),
-                     ("render.novel_views", 1), ("decode.upsample", 1)):
+    for key, low in MIN_INTEGERS:
         _number(cfg, key, low, integer=True)
     _number(cfg, "sampler.rescale_t", 1e-6)
+    if cfg.dataset.num_objects is not None:
+        _number(cfg, "dataset.num_objects", 1, integer=True)
     g = cfg.guidance
     _require(g.reduction in REDUCTIONS, "guidance.reduction", g.reduction, f"must be one of {REDUCTIONS}")
     _require(g.terms in TERMS, "guidance.terms", g.terms, f"must be one of {TERMS}")
-    _require(g.schedule in SCHEDULES, "guidance.schedule", g.schedule, f"must be one of {tuple(SCHEDULES)}")
     _require(0 <= g.cooldown_start <= 1, "guidance.cooldown_start", g.cooldown_start, "must be in [0, 1]")
+    _named(cfg, "guidance.schedule", "guidance.schedules")
+    _named(cfg, "guidance.likelihood", "guidance.likelihoods")
     lo, hi = cfg.sampler.cfg_interval
     _require(0 <= lo <= hi <= 1, "sampler.cfg_interval", [lo, hi], "must be [lo, hi] with 0 <= lo <= hi <= 1")
     _require(cfg.observability.num_views <= cfg.render.max_views, "observability.num_views",
              cfg.observability.num_views, f"exceeds render.max_views={cfg.render.max_views}")
-    sources = ("rendered", "files")
-    _require(cfg.observations.source in sources, "observations.source", cfg.observations.source, f"must be one of {sources}")
-    m = cfg.method
-    _require(m.init in METHOD_INITS, "method.init", m.init, f"must be one of {METHOD_INITS}")
-    if m.init == "latent":
-        _number(cfg, "method.steps", 1, integer=True)
-        _require(0 <= m.start_index < m.steps, "method.start_index", m.start_index, f"must be in [0, {m.steps})")
+    _require(cfg.observations.source in OBSERVATION_SOURCES, "observations.source", cfg.observations.source,
+             f"must be one of {OBSERVATION_SOURCES}")
+    component(cfg, "method")
+    component(cfg, "backbone")

@@ -1,30 +1,38 @@
 """Stage "ICP-align and score": the paper's geometry metrics, novel-view metrics, pictures.
 
 Geometry: both meshes normalised to [-1, 1] independently, ICP (several rotation starts),
-30,000 surface samples each, CD / SD / F-score (definitions in conf/score and the README).
-Novel views: the level's 8 seeded views >= 30 degrees from every source view, identical for
+30,000 surface samples each, CD / SD / F-score (definitions in conf/score and docs/scoring.md).
+Novel views: the level's seeded views >= 30 degrees from every source view, identical for
 every method. Also the voxel IoU against the ground truth in the canonical frame.
 """
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import trimesh
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import OmegaConf
 from PIL import Image
 
 from pipeline.stage import Stage
-from stages.datasets.meshing import occupancy_grid
-from stages.rendering.cameras import Camera
+from stages.datasets.meshing import load_mesh, occupancy_grid
 
 STAGE = Stage(
-    name="align_score", version=1,
-    reads=("score", "observability.name"),
-    needs=("decode", "render_observations"),
+    name="align_score", version=2,
+    reads=("score", "decode.threshold", "seed"),
+    needs=("decode", "render_observations", "novel_views"),
     writes=("metrics.json",),
+    figures=("novel_views.png", "error_figure.png"),
     doc="Per-object metrics (CD, SD, F-score, IoU, perceptual, PSNR, SSIM) and figures.")
+
+
+@dataclass
+class Scores:
+    """One object's metrics (flat floats)."""
+
+    metrics: dict[str, float]
 
 
 def voxel_iou(logits: np.ndarray, gt_mesh: trimesh.Trimesh, threshold: float) -> float:
@@ -35,19 +43,34 @@ def voxel_iou(logits: np.ndarray, gt_mesh: trimesh.Trimesh, threshold: float) ->
     return float(np.logical_and(gt, pred).sum() / union) if union else 1.0
 
 
-def run(cfg: DictConfig, pred_mesh: trimesh.Trimesh | None, logits: np.ndarray, gt_mesh: trimesh.Trimesh,
-        novel: list[Camera], perceptual, out: Path, gt_views: np.ndarray | None = None) -> dict:
-    """Score one object into ``out``; returns its metrics. ``gt_views``: the GT already
-    rendered from ``novel`` (the render stage stores them), so only the prediction is rendered."""
+def perceptual_metric(ctx):
+    """The configured perceptual metric, built once per process."""
+    from stages.metrics.perceptual import PerceptualMetric
+
+    p = ctx.cfg.score.perceptual
+    return ctx.resource(f"perceptual:{p.net}/{p.fallback_net}", lambda: PerceptualMetric(net=p.net, fallback_net=p.fallback_net))
+
+
+def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
+    """Score each object's decoded mesh against its ground truth."""
     from stages.metrics.scoring import score_object
 
-    s = cfg.score
-    result = score_object(pred_mesh, gt_mesh, novel, num_points=s.num_points, seed=cfg.seed,
-                          icp=OmegaConf.to_container(s.icp), chamfer=OmegaConf.to_container(s.chamfer),
-                          perceptual=perceptual, figure_cameras=novel[:2] if s.figures else None, gt_views=gt_views)
-    metrics = dict(result.metrics)
-    metrics["iou"] = voxel_iou(logits.astype(np.float32), gt_mesh, cfg.decode.threshold)
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
-    for name, image in result.images.items():
-        Image.fromarray(image).save(out / f"{name}.png")
-    return metrics
+    cfg, s = ctx.cfg, ctx.cfg.score
+    perceptual = perceptual_metric(ctx)
+    for decoded, views, novel, out in zip(upstream["decode"], upstream["render_observations"], upstream["novel_views"],
+                                          out_dirs):
+        gt_mesh = load_mesh(views.gt_path)
+        result = score_object(decoded.mesh, gt_mesh, novel.cameras, num_points=s.num_points, seed=cfg.seed,
+                              icp=OmegaConf.to_container(s.icp), chamfer=OmegaConf.to_container(s.chamfer),
+                              perceptual=perceptual, figure_cameras=novel.cameras[:2] if s.figures else None,
+                              gt_views=novel.gt_views)
+        metrics = dict(result.metrics)
+        metrics["iou"] = voxel_iou(decoded.logits, gt_mesh, cfg.decode.threshold)
+        (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
+        for name, image in result.images.items():
+            Image.fromarray(image).save(out / f"{name}.png")
+
+
+def load(entry: Path) -> Scores:
+    """Read an entry back."""
+    return Scores(json.loads((entry / "metrics.json").read_text()))

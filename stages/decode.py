@@ -6,6 +6,7 @@ surface); unseen vertices take the nearest seen colour.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -21,11 +22,25 @@ from stages.rendering.cameras import Camera, project
 from stages.rendering.render import render_depth
 
 STAGE = Stage(
-    name="decode", version=2,
-    reads=("decode", "backbone.name", "backbone.weights"),
+    name="decode", version=3,
+    reads=("decode", "backbone.name", "backbone.fingerprint"),
     needs=("sample", "render_observations"),
     writes=("logits.npy", "pred.glb", "pred.ply"),
+    batch="backbone.batch_size",
     doc="Occupancy logits and a coloured marching-cubes mesh of each sample.")
+
+
+@dataclass
+class Decoded:
+    """One object's occupancy logits (R, R, R) float32 and its entry (the meshes are read on demand)."""
+
+    logits: np.ndarray
+    entry: Path
+
+    @property
+    def mesh(self) -> trimesh.Trimesh | None:
+        """The predicted mesh, or None for an empty prediction."""
+        return load_mesh(self.entry)
 
 
 def logits_to_mesh(logits: np.ndarray, threshold: float = 0.0, upsample: int = 1) -> trimesh.Trimesh | None:
@@ -66,6 +81,18 @@ def colour_from_views(mesh: trimesh.Trimesh, rgbs: list[np.ndarray], cameras: li
     return np.concatenate([colors, np.full((len(colors), 1), 255, np.uint8)], axis=1)
 
 
+def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
+    """Decode the batch's latents, mesh each one and colour it from the views that conditioned it."""
+    backbone = ctx.backbone
+    latents = torch.from_numpy(np.stack([s.latent for s in upstream["sample"]]))
+    with torch.no_grad():
+        logits = backbone.decode_logits(latents.to(backbone.device)).cpu().numpy()
+    for lg, sample, views, out in zip(logits, upstream["sample"], upstream["render_observations"], out_dirs):
+        used = range(sample.views_used)
+        write_entry(out, lg, ctx.cfg.decode.threshold, ctx.cfg.decode.upsample, [views.rgb[i] for i in used],
+                    [views.cameras[i] for i in used])
+
+
 def write_entry(out: Path, logits: np.ndarray, threshold: float, upsample: int, rgbs: list[np.ndarray],
                 cameras: list[Camera]) -> None:
     """Write logits and the coloured mesh (an empty prediction writes empty mesh files)."""
@@ -78,6 +105,11 @@ def write_entry(out: Path, logits: np.ndarray, threshold: float, upsample: int, 
     mesh.visual.vertex_colors = colour_from_views(mesh, rgbs, cameras)
     mesh.export(out / "pred.glb")
     mesh.export(out / "pred.ply")
+
+
+def load(entry: Path) -> Decoded:
+    """Read an entry back."""
+    return Decoded(np.load(entry / "logits.npy").astype(np.float32), entry)
 
 
 def load_mesh(entry: Path) -> trimesh.Trimesh | None:

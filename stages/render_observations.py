@@ -1,13 +1,13 @@
-"""Stage "render observations": ground-truth mesh, the selected RGB-D views, nested view
-selection per observability level, and the novel views used for scoring.
+"""Stage "render observations": the normalised ground-truth mesh and the RGB-D views a user
+would have captured, one seeded selection per object.
 
-Observability is not read here: one entry serves low, medium and high (the levels are
-nested prefixes of the same seeded selection), so an observability sweep renders once.
+Observability is not read here: its levels are nested prefixes of this one selection (the
+first n views), so an observability sweep renders once.
 """
 from __future__ import annotations
 
-import hashlib
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -15,24 +15,30 @@ from omegaconf import DictConfig
 from PIL import Image
 
 from pipeline.stage import Stage
-from stages.datasets.loaders import ObjectSpec
 from stages.rendering.cameras import Camera, orbit_camera, project
 from stages.rendering.render import render_mesh
-
-LEVELS = {"low": 1, "medium": 2, "high": 5}
+from stages.seeding import object_rng
 
 STAGE = Stage(
-    name="render_observations", version=4,
-    reads=("dataset.name", "dataset.base_seed", "dataset.mesh_resolution", "dataset.extent", "render", "seed"),
-    writes=("gt.glb", "views.npz", "selection.json", "novel_gt.npz", "contact_sheet.png"),
-    doc="Normalised GT mesh, RGB/mask/depth of the selected views, nested selections and novel views "
-        "(cameras and the GT rendered from them, so scoring renders only the prediction).")
+    name="render_observations", version=5,
+    reads=("dataset.name", "dataset.base_seed", "dataset.mesh_resolution", "dataset.extent", "render.size",
+           "render.focal", "render.distance", "render.ring_views", "render.ring_elevation", "render.random_views",
+           "render.elevation_min", "render.elevation_max", "render.max_views", "seed"),
+    writes=("gt.glb", "views.npz", "cameras.json", "contact_sheet.png"),
+    figures=("contact_sheet.png",),
+    doc="Normalised GT mesh and RGB / mask / depth of the seeded view selection (levels are its prefixes).")
 
 
-def object_rng(seed: int, object_id: str, salt: str) -> np.random.Generator:
-    """A generator seeded by (seed, object, purpose): independent of batch order."""
-    digest = hashlib.sha256(f"{seed}:{object_id}:{salt}".encode()).digest()
-    return np.random.default_rng(int.from_bytes(digest[:8], "little"))
+@dataclass
+class RenderedViews:
+    """One object's views: (V, H, W, 3) uint8 RGB, (V, H, W) mask and metric z-depth (0 = no hit),
+    their cameras (canonical frame), and the ground-truth mesh file."""
+
+    rgb: np.ndarray
+    mask: np.ndarray
+    depth: np.ndarray
+    cameras: list[Camera]
+    gt_path: Path
 
 
 def candidate_cameras(cfg: DictConfig, rng: np.random.Generator) -> list[Camera]:
@@ -52,36 +58,30 @@ def select_views(pool: list[Camera], count: int, rng: np.random.Generator) -> li
     return [pool[i] for i in rng.permutation(len(pool))[:count]]
 
 
-def run(cfg: DictConfig, spec: ObjectSpec, out: Path) -> None:
-    """Render one object into ``out`` (a temporary entry folder)."""
-    from stages.datasets.meshing import load_mesh
-    from stages.metrics.heatmaps import render_views
-    from stages.metrics.novel_views import select_novel_views
+def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
+    """Render each object into its entry folder."""
+    for spec, out in zip(objects, out_dirs):
+        render_object(ctx.cfg, spec, out)
 
+
+def render_object(cfg: DictConfig, spec, out: Path) -> None:
+    """The views of one object, its exported mesh and a contact sheet of what was observed."""
     mesh = spec.load()
     rng = object_rng(cfg.seed, spec.object_id, "views")
     views = select_views(candidate_cameras(cfg, rng), cfg.render.max_views, rng)
     renders = [render_mesh(mesh, cam) for cam in views]
     np.savez_compressed(out / "views.npz", rgb=np.stack([r.rgb for r in renders]),
                         mask=np.stack([r.mask for r in renders]), depth=np.stack([r.depth for r in renders]))
-    selection = {"cameras": [c.to_dict() for c in views], "levels": {}, "novel": {}}
-    for level, n in LEVELS.items():
-        n = min(n, len(views))
-        selection["levels"][level] = list(range(n))
-        novel = select_novel_views(views[:n], n=cfg.render.novel_views, min_angle_deg=cfg.render.novel_min_angle,
-                                   seed=int(object_rng(cfg.seed, spec.object_id, f"novel-{level}").integers(2**31)),
-                                   distance=cfg.render.distance, size=cfg.render.size, focal=cfg.render.focal,
-                                   elevation_range=(cfg.render.elevation_min, cfg.render.elevation_max))
-        selection["novel"][level] = [c.to_dict() for c in novel]
-    (out / "selection.json").write_text(json.dumps(selection))
+    (out / "cameras.json").write_text(json.dumps([c.to_dict() for c in views]))
     mesh.export(out / "gt.glb")
-    gt = load_mesh(out / "gt.glb")
-    np.savez_compressed(out / "novel_gt.npz", **{level: render_views(gt, [Camera.from_dict(c) for c in cams])
-                                                 for level, cams in selection["novel"].items()})
-    novel = Camera.from_dict(selection["novel"]["high"][0])
     sheet = contact_sheet(renders)
-    cloud = point_cloud_view(np.stack([r.depth for r in renders]), views, novel)
+    cloud = point_cloud_view(np.stack([r.depth for r in renders]), views, overview_camera(views[0]))
     Image.fromarray(np.concatenate([sheet, _pad_width(cloud, sheet.shape[1])], axis=0)).save(out / "contact_sheet.png")
+
+
+def overview_camera(like: Camera) -> Camera:
+    """A fixed oblique camera (azimuth 45, elevation 35) for the point-cloud picture."""
+    return orbit_camera(45.0, 35.0, float(np.linalg.norm(like.center)), like.width, like.height, float(like.K[0, 0]))
 
 
 def contact_sheet(renders) -> np.ndarray:
@@ -99,7 +99,7 @@ def contact_sheet(renders) -> np.ndarray:
 
 
 def point_cloud_view(depths: np.ndarray, views: list[Camera], camera: Camera) -> np.ndarray:
-    """The partial point cloud of all rendered views splatted into a novel view (coloured by view)."""
+    """The partial point cloud of all rendered views splatted into another view (coloured by view)."""
     from stages.observations import from_views
 
     image = np.full((camera.height, camera.width, 3), 255, np.uint8)
@@ -118,15 +118,9 @@ def _pad_width(image: np.ndarray, width: int) -> np.ndarray:
     return out
 
 
-def load(entry: Path) -> dict:
-    """Read an entry back: arrays, cameras, selections."""
+def load(entry: Path) -> RenderedViews:
+    """Read an entry back."""
     with np.load(entry / "views.npz") as data:
-        arrays = {k: data[k] for k in data.files}
-    sel = json.loads((entry / "selection.json").read_text())
-    arrays["cameras"] = [Camera.from_dict(c) for c in sel["cameras"]]
-    arrays["levels"] = sel["levels"]
-    arrays["novel"] = {k: [Camera.from_dict(c) for c in v] for k, v in sel["novel"].items()}
-    with np.load(entry / "novel_gt.npz") as novel_gt:
-        arrays["novel_gt"] = {k: novel_gt[k] for k in novel_gt.files}
-    arrays["gt_path"] = entry / "gt.glb"
-    return arrays
+        rgb, mask, depth = data["rgb"], data["mask"], data["depth"]
+    cameras = [Camera.from_dict(c) for c in json.loads((entry / "cameras.json").read_text())]
+    return RenderedViews(rgb, mask, depth, cameras, entry / "gt.glb")

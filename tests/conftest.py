@@ -22,3 +22,18 @@ def compose_config(overrides: list[str] | None = None, name: str = "config") -> 
 def debug_cfg(tmp_path) -> DictConfig:
     """Debug config writing into a temporary outputs folder, tracking off."""
     return compose_config(["debug=default", f"paths.outputs={tmp_path}", "tracking.enabled=false"])
+
+
+def observed_inputs(cfg: DictConfig, num_views: int = 1, with_rays: bool = True):
+    """Render the config's objects (observation stages only) and build every object's method
+    inputs; returns (experiment, inputs)."""
+    from pipeline.experiment import Experiment
+    from pipeline.graph import RENDER, observation_graph
+    from stages.inputs import object_inputs
+
+    experiment = Experiment(cfg, progress=False, graph=observation_graph())
+    experiment.executor.run()
+    backbone = experiment.context.backbone
+    inputs = [object_inputs(cfg, o.object_id, experiment.executor.artifact(RENDER, i), backbone, num_views, with_rays)
+              for i, o in enumerate(experiment.objects)]
+    return experiment, inputs

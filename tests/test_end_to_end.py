@@ -46,12 +46,14 @@ def test_single_run_prints_summary_and_tracks(store):
     row = runs.iloc[0]
     assert row["params.method.name"] == "ours" and row["params.sampler.steps"] == "4"
     assert row["metrics.cd"] > 0 and row["metrics.prior_cd"] > 0
-    assert row["tags.stage_key.guided_sample"]
+    assert row["tags.stage_key.sample"] and row["tags.stage_key.sample_prior"]
     artifacts = Path(row["artifact_uri"].replace("file://", ""))
     assert (artifacts / "per_object.csv").is_file() and (artifacts / "config.yaml").is_file()
     assert len((artifacts / "per_object.csv").read_text().strip().splitlines()) == 3
-    assert (artifacts / "figures" / "novel_views_sheet.png").is_file()
-    assert (artifacts / "figures" / "prior_novel_views_sheet.png").is_file()
+    assert (artifacts / "figures" / "align_score" / "novel_views.png").is_file()
+    assert (artifacts / "figures" / "align_score_prior" / "novel_views.png").is_file()
+    assert (artifacts / "figures" / "render_observations" / "contact_sheet.png").is_file()
+    assert "figures logged: figures/" in proc.stdout
 
 
 def test_rerun_recomputes_nothing_and_prior_is_free(store):
@@ -64,7 +66,7 @@ def test_rerun_recomputes_nothing_and_prior_is_free(store):
     proc = run_pipeline(["debug=default", "method=prior"], store)
     assert proc.returncode == 0, proc.stderr[-3000:]
     prior = _runs(store, "obsguide").sort_values("start_time").iloc[-1]
-    assert prior["metrics.computed.sample_prior"] == 0 and prior["metrics.computed.align_score"] == 0
+    assert all(prior[c] == 0 for c in computed)
 
 
 def test_bad_override_fails_before_work(store, tmp_path):
@@ -103,7 +105,7 @@ def test_interrupted_sweep_resumes_without_recomputing_finished_entries(tmp_path
     sweep = ["debug=default", "sampler.steps=30", "guidance.lambda_g=1,2", "-m"]
     proc = subprocess.Popen([sys.executable, "-m", "pipeline", f"paths.outputs={tmp_path}", *sweep], cwd=REPO, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    sampled = tmp_path / "cache" / "guided_sample"
+    sampled = tmp_path / "cache" / "sample"
     deadline = time.time() + 300
     while time.time() < deadline and len(list(sampled.glob("*/*/manifest.json"))) < 2 and proc.poll() is None:
         time.sleep(0.2)
@@ -118,8 +120,8 @@ def test_interrupted_sweep_resumes_without_recomputing_finished_entries(tmp_path
     assert sorted(resumed["params.guidance.lambda_g"].astype(float)) == [1.0, 2.0]
     assert (resumed["status"] == "FINISHED").all()
     assert (resumed["metrics.computed.render_observations"] == 0).all()
-    sampled_before = sum(1 for p in complete if p.parent.parent.name == "guided_sample")
-    assert resumed["metrics.computed.guided_sample"].sum() == 4 - sampled_before
+    sampled_before = sum(1 for p in complete if p.parent.parent.name == "sample")
+    assert (resumed["metrics.computed.sample"] + resumed["metrics.computed.sample_prior"]).sum() == 6 - sampled_before
     assert set(runs["status"]) <= {"FINISHED", "KILLED"}
     assert all((p / "manifest.json").is_file() for p in complete)
     entries = [p for p in tmp_path.glob("cache/*/*/*") if p.is_dir() and not p.name.startswith(".")]
@@ -132,7 +134,7 @@ def test_interrupted_sweep_resumes_without_recomputing_finished_entries(tmp_path
 def test_parallel_jobs_share_entries(tmp_path):
     proc = run_pipeline(["debug=default", "guidance.lambda_g=1,2", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", "-m"], tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert len(list((tmp_path / "cache" / "sample_prior").glob("*/*/manifest.json"))) == 2
+    assert len(list((tmp_path / "cache" / "sample").glob("*/*/manifest.json"))) == 2 + 4
     runs = _runs(tmp_path, "obsguide")
     assert (runs[runs["tags.obsguide.kind"] == "job"]["status"] == "FINISHED").sum() == 2
 

@@ -1,14 +1,8 @@
 # @package _global_
 # The paper's Table 2: five cumulative rows on high observability, single view.
-observability:
-  name: high
-  num_views: 5
-method:
-  name: ours
-  guided: true
-  pointmap: false
-  multiview: false
-  init: noise
+defaults:
+  - override /observability: high
+  - override /method: ours
 table2:
   short_steps: 50          # rows 1-3 (the paper's 50)
   long_steps: 200          # rows 4-5 (the paper's 200)

@@ -1,8 +1,9 @@
 # Embedded default: the project's small SAM-3D-shaped model (weights shipped in the repo).
+_target_: stages.backbones.tiny.backbone.TinySpec
 name: tiny
 weights: null          # default: stages/backbones/tiny/weights/tiny.safetensors
 device: cpu
 batch_size: 30         # objects sampled together
 grid_resolution: 32
 attention_layer: 2     # cross-attention layer read by the MV-SAM3D entropy weighting
-fingerprint: null       # filled in by the runner from the weights (file content hash): what the cache keys read, never the path
+fingerprint: null      # filled in from the weights' content before any work: what cache keys read, never the path

@@ -1,6 +1,3 @@
-# Ours: ray-consistent guidance of the single-view prior.
+# Ours: ray-consistent guidance of the single-view prior (settings: the guidance group).
+_target_: stages.methods.ours.Ours
 name: ours
-guided: true
-pointmap: false
-multiview: false
-init: noise

@@ -1,8 +1,5 @@
 # Ours + MV: MV-SAM3D fusion plus ray-consistent guidance.
+_target_: stages.methods.ours.OursMV
 name: ours_mv
-guided: true
-pointmap: false
-multiview: true
-init: noise
 alpha: 30.0
 min_weight: 0.001

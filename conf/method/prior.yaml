@@ -1,6 +1,3 @@
 # The backbone alone, conditioned on the first selected view (image + mask, no pointmap).
+_target_: stages.methods.prior.Prior
 name: prior
-guided: false
-pointmap: false
-multiview: false
-init: noise

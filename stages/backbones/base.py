@@ -123,3 +123,42 @@ class Backbone(ABC):
         """Initial noise of the latent dict (drawn on CPU so seeds match across devices)."""
         shape = torch.randn(batch, self.latent_resolution ** 3, self.latent_channels, generator=generator)
         return {"shape": shape.to(self.device)}
+
+
+@dataclass
+class BackboneSpec(ABC):
+    """How to build a backbone: instantiated by Hydra from ``conf/backbone/<name>.yaml``
+    (``_target_``) without loading anything, so a fully cached run never loads a model.
+
+    Fields:
+        name: the backbone's name in tables and run names.
+        weights: its checkpoint (a file or a folder; None: the backbone's default).
+        device: torch device it runs on.
+        batch_size: objects sampled together (never changes a result).
+        grid_resolution: side of the occupancy grid its decoder outputs.
+        attention_layer: cross-attention layer MV-SAM3D's entropy weights read.
+        fingerprint: what cache keys read for the weights (filled in before any work from
+            ``weights_fingerprint``; never set it by hand).
+    """
+
+    name: str
+    weights: str | None = None
+    device: str = "cpu"
+    batch_size: int = 1
+    grid_resolution: int = 32
+    attention_layer: int = 0
+    fingerprint: str | None = None
+
+    @abstractmethod
+    def weights_fingerprint(self) -> str:
+        """Identifies the weights' content (so retrained weights never reuse old samples)."""
+
+    @abstractmethod
+    def load(self) -> Backbone:
+        """The loaded backbone, on ``device``."""
+
+    def check(self) -> None:
+        """Raise a clear error naming the key or file when this machine cannot run the backbone."""
+        if self.device.startswith("cuda") and not torch.cuda.is_available():
+            raise ValueError(f"backbone.device={self.device!r} but torch sees no CUDA device on this machine "
+                             "(use backbone.device=cpu)")

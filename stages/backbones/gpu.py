@@ -1,28 +1,58 @@
-"""SAM 3D and TRELLIS adapters (GPU only, optional extra).
-
-Not yet implemented or verified on a GPU: selecting them fails at once with a message
-saying what is missing, so no run silently falls back to another model.
-"""
+"""SAM 3D and TRELLIS (GPU only, optional): their specs fail at once, before any work, with
+what is missing, so no run silently falls back to another model."""
 from __future__ import annotations
 
 import importlib.util
+from dataclasses import dataclass
+from typing import ClassVar
+
+import torch
+
+from stages.backbones.base import Backbone, BackboneSpec
 
 
-def missing_requirements(name: str) -> list[str]:
-    """What this machine lacks to run backbone ``name``."""
-    missing = []
-    package = {"sam3d": "sam3d_objects", "trellis": "trellis"}[name]
-    if importlib.util.find_spec(package) is None:
-        missing.append(f"the upstream package `{package}` (see README: optional GPU backbones)")
-    import torch
+@dataclass
+class UpstreamSpec(BackboneSpec):
+    """A backbone provided by an upstream package (see the README's GPU section).
 
-    if not torch.cuda.is_available():
-        missing.append("a CUDA GPU (SAM 3D needs >= 32 GB)")
-    return missing
+    Fields: those of :class:`BackboneSpec`; ``weights`` is the checkpoint folder.
+    """
+
+    package: ClassVar[str] = ""
+
+    def missing(self) -> list[str]:
+        """What this machine lacks to run the backbone."""
+        missing = []
+        if importlib.util.find_spec(self.package) is None:
+            missing.append(f"the upstream package `{self.package}` (README: GPU backbones)")
+        if not torch.cuda.is_available():
+            missing.append("a CUDA GPU")
+        missing.append("the adapter itself (not implemented in this version)")
+        return missing
+
+    def check(self) -> None:
+        """Fail naming everything that is missing."""
+        raise RuntimeError(f"backbone={self.name} cannot run here: missing {'; '.join(self.missing())}")
+
+    def weights_fingerprint(self) -> str:
+        """The configured checkpoint location (its content is not hashed)."""
+        return f"{self.name}:{self.weights}"
+
+    def load(self) -> Backbone:
+        """Never reached: check() refuses first."""
+        self.check()
+        raise AssertionError("unreachable")
 
 
-def load_gpu_backbone(cfg):
-    """Fail clearly: the adapter is not available in this build."""
-    missing = missing_requirements(cfg.name)
-    detail = "; ".join(missing) if missing else "the adapter itself (not implemented in this version)"
-    raise RuntimeError(f"backbone={cfg.name} cannot run here: missing {detail}")
+@dataclass
+class Sam3dSpec(UpstreamSpec):
+    """SAM 3D Objects' geometry stage (facebookresearch/sam-3d-objects)."""
+
+    package: ClassVar[str] = "sam3d_objects"
+
+
+@dataclass
+class TrellisSpec(UpstreamSpec):
+    """TRELLIS' sparse-structure stage (microsoft/TRELLIS)."""
+
+    package: ClassVar[str] = "trellis"

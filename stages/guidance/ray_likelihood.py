@@ -53,7 +53,7 @@ def _as_rays(x: ArrayLike, name: str) -> torch.Tensor:
     return t.reshape(-1, 3)
 
 
-def _paired_rays(starts: ArrayLike, rows: ArrayLike, starts_name: str,
+def paired_rays(starts: ArrayLike, rows: ArrayLike, starts_name: str,
                  rows_name: str) -> tuple[torch.Tensor, torch.Tensor]:
     """(N, 3) rows and their (N, 3) or shared (1, 3) starts, as float64 tensors."""
     starts_t, rows_t = _as_rays(starts, starts_name), _as_rays(rows, rows_name)
@@ -116,7 +116,8 @@ def _start_planes(u0: torch.Tensor, du: torch.Tensor, t0: torch.Tensor, step: to
 
 
 def _traverse(u0: torch.Tensor, du: torch.Tensor, t_max: float, exclude: torch.Tensor,
-              resolution: int) -> tuple[torch.Tensor, int]:
+              resolution: int, field: torch.Tensor | None = None
+              ) -> tuple[torch.Tensor, int, torch.Tensor | None]:
     """Count, per voxel, the rays u0 + t * du, 0 <= t <= t_max, crossing it inside the cube.
 
     u0, du: (3, N) float64 start and direction in voxel units; t_max: 1 for segments,
@@ -126,19 +127,25 @@ def _traverse(u0: torch.Tensor, du: torch.Tensor, t_max: float, exclude: torch.T
     step counting the voxel a ray leaves; crossings within TIE_TOL of the earliest one
     are taken together (edge/corner ties). A finished ray stops in the voxel holding
     its end, which is counted (unless excluded) when finished rays are compacted away,
-    once they are a quarter of the batch. Returns int64 (R^3,) counts and the number of
-    rays that cross the cube.
+    once they are a quarter of the batch. Returns int64 (R^3,) counts, the number of
+    rays that cross the cube and, when ``field`` (a float64 (R^3,) value per voxel) is
+    given, each ray's sum of field over the voxels counted for it, (N,) in input order
+    (0 for rays that miss the cube); otherwise None.
     """
     n_vox = resolution**3
     counts = torch.zeros(n_vox + 1, dtype=torch.int64)
     step, inv, offset = _axis_params(u0, du)
     t_in, t_out = _slab_interval(u0, inv, offset, resolution)
     t0, t1 = t_in.clamp(min=0.0), t_out.clamp(max=t_max)
+    n_rays = t0.shape[0]
     keep = (t0 + TIE_TOL < t1).nonzero()[:, 0]
-    if keep.shape[0] < t0.shape[0]:
+    if keep.shape[0] < n_rays:
         u0, du, step, inv, offset = (x.index_select(1, keep) for x in (u0, du, step, inv, offset))
         t0, t1, exclude = t0[keep], t1[keep], exclude[keep]
     state = _dda_state(u0, du, t0, t1, exclude, step, inv, offset, resolution)
+    state = torch.cat([state, keep[None].to(torch.float64)])
+    per_ray = None if field is None else torch.zeros(n_rays, dtype=torch.float64)
+    padded = None if field is None else torch.cat([field.to(torch.float64), field.new_zeros(1, dtype=torch.float64)])
     advance = torch.empty_like(state[0:3])
     ones = torch.ones(state.shape[1], dtype=torch.int64)
     while state.shape[1] > 0:
@@ -149,14 +156,20 @@ def _traverse(u0: torch.Tensor, du: torch.Tensor, t_max: float, exclude: torch.T
         t_min = torch.minimum(torch.minimum(t_next[0], t_next[1]), t_next[2])
         alive = t_min < t_stop
         flat = (base + (crossings * strides).sum(dim=0)).long()
-        counts.scatter_add_(0, torch.where(alive, flat, n_vox), ones[:n])
+        counted = torch.where(alive, flat, n_vox)
+        counts.scatter_add_(0, counted, ones[:n])
+        if per_ray is not None:
+            per_ray.index_add_(0, state[15].long(), padded[counted])
         torch.le(t_next, torch.where(alive, t_min + TIE_TOL, -math.inf), out=advance[:, :n])
         crossings += advance[:, :n]
         if int(alive.sum()) < 0.75 * n:
             last, excluded = flat[~alive], state[14, ~alive].long()
-            counts.scatter_add_(0, torch.where(last == excluded, n_vox, last), ones[:last.shape[0]])
+            counted = torch.where(last == excluded, n_vox, last)
+            counts.scatter_add_(0, counted, ones[:last.shape[0]])
+            if per_ray is not None:
+                per_ray.index_add_(0, state[15, ~alive].long(), padded[counted])
             state = state.index_select(1, alive.nonzero()[:, 0])
-    return counts[:n_vox], keep.shape[0]
+    return counts[:n_vox], keep.shape[0], per_ray
 
 
 def _dda_state(u0: torch.Tensor, du: torch.Tensor, t0: torch.Tensor, t1: torch.Tensor,
@@ -206,7 +219,7 @@ def _surface_counts(origins: torch.Tensor, points: torch.Tensor, resolution: int
     surface = _hit_voxels(points, resolution)
     ends = _pull_back(origins, points, free_margin / resolution) if free_margin > 0 else points
     last = torch.where((ends.abs() <= 0.5).all(dim=1), _hit_voxels(ends, resolution), -1)
-    free, _ = _traverse(*_voxel_frame(origins, ends, resolution), 1.0, last, resolution)
+    free, _, _ = _traverse(*_voxel_frame(origins, ends, resolution), 1.0, last, resolution)
     return torch.bincount(surface, minlength=resolution**3), free, n_valid, n_dropped
 
 
@@ -222,8 +235,29 @@ def _background_counts(origins: torch.Tensor, dirs: torch.Tensor,
     valid = torch.isfinite(origins).all(dim=1) & torch.isfinite(dirs).all(dim=1) & (norm[:, 0] > 0)
     origins, dirs = origins[valid], dirs[valid] / norm[valid]
     none = torch.full((dirs.shape[0],), -1, dtype=torch.int64)
-    free, used = _traverse(*_voxel_frame(origins, origins + dirs, resolution), math.inf, none, resolution)
+    free, used, _ = _traverse(*_voxel_frame(origins, origins + dirs, resolution), math.inf, none, resolution)
     return free, used, int((~valid).sum())
+
+
+def traverse_segments(origins: torch.Tensor, ends: torch.Tensor, resolution: int,
+                      exclude: torch.Tensor | None = None, field: torch.Tensor | None = None
+                      ) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Crossing counts (R^3,) int64 of the segments origins[i] -> ends[i] (float64 (N, 3),
+    canonical frame), each ray's own ``exclude`` voxel (flat index, -1 for none) not
+    counted; with ``field`` (R^3,) also each ray's sum of it over its counted voxels (N,)."""
+    none = torch.full((ends.shape[0],), -1, dtype=torch.int64)
+    counts, _, per_ray = _traverse(*_voxel_frame(origins.expand_as(ends), ends, resolution), 1.0,
+                                   none if exclude is None else exclude, resolution, field)
+    return counts, per_ray
+
+
+def traverse_halflines(origins: torch.Tensor, dirs: torch.Tensor, resolution: int,
+                       field: torch.Tensor | None = None) -> tuple[torch.Tensor, int, torch.Tensor | None]:
+    """Crossing counts (R^3,) of the half-lines origins[i] + s dirs[i], s >= 0 (unit or not),
+    the number of them that cross the cube, and with ``field`` each one's sum of it (N,)."""
+    none = torch.full((dirs.shape[0],), -1, dtype=torch.int64)
+    origins = origins.expand_as(dirs)
+    return _traverse(*_voxel_frame(origins, origins + dirs, resolution), math.inf, none, resolution, field)
 
 
 def _pull_back(origins: torch.Tensor, points: torch.Tensor, distance: float) -> torch.Tensor:
@@ -318,7 +352,7 @@ class RayObservations:
             raise ValueError(f"resolution must be >= 1, got {resolution}")
         if (background_origins is None) != (background_dirs is None):
             raise ValueError("background_origins and background_dirs must be given together")
-        origins, points = _paired_rays(origins, points, "origins", "points")
+        origins, points = paired_rays(origins, points, "origins", "points")
         n_vox = resolution**3
         hits = torch.zeros(n_vox, dtype=torch.int64)
         free = torch.zeros(n_vox, dtype=torch.int64)
@@ -328,7 +362,7 @@ class RayObservations:
             h, f, k, d = _surface_counts(chunk_origins, chunk_points, resolution, free_margin)
             hits, free, kept, dropped = hits + h, free + f, kept + k, dropped + d
         if background_dirs is not None:
-            bg_origins, bg_dirs = _paired_rays(background_origins, background_dirs,
+            bg_origins, bg_dirs = paired_rays(background_origins, background_dirs,
                                                "background_origins", "background_dirs")
             for start in _chunks(bg_dirs.shape[0], chunk_size):
                 f, u, d = _background_counts(_pick(bg_origins, start, chunk_size),

@@ -15,13 +15,15 @@ They cover the variants used around training-free flow guidance:
 - ``linear_decay`` (1 - t) and ``cosine_decay`` (0.5 (1 + cos(pi t))): the smooth decays
   of Feng et al. 2025.
 
-Build one by name with :func:`make_schedule`; :data:`SCHEDULES` maps names to classes.
+The guidance config group names them (``guidance.schedules``) and Hydra builds the chosen one.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
-from typing import Callable
+from dataclasses import dataclass
+
+
+COOLDOWN_SHAPES = ("linear", "cosine", "step")
 
 
 def _check_time(t: float) -> float:
@@ -130,29 +132,3 @@ class CosineDecay:
         return 0.5 * (1.0 + math.cos(math.pi * _check_time(t)))
 
 
-COOLDOWN_SHAPES = ("linear", "cosine", "step")
-
-SCHEDULES: dict[str, type] = {
-    "constant": Constant,
-    "posterior": Posterior,
-    "cooldown": Cooldown,
-    "linear_decay": LinearDecay,
-    "cosine_decay": CosineDecay,
-}
-
-
-def make_schedule(name: str, **params: float | str) -> Callable[[float], float]:
-    """The schedule called name, built with params (see each class for its parameters).
-
-    Raises ValueError for an unknown name (listing the valid ones), an unknown parameter
-    (listing the accepted ones) or an invalid parameter value.
-    """
-    if name not in SCHEDULES:
-        raise ValueError(f"unknown guidance schedule {name!r}; valid: {', '.join(SCHEDULES)}")
-    cls = SCHEDULES[name]
-    accepted = [f.name for f in fields(cls)]
-    unknown = sorted(set(params) - set(accepted))
-    if unknown:
-        raise ValueError(f"schedule {name!r} got unknown parameters {unknown}; "
-                         f"accepted: {accepted or 'none'}")
-    return cls(**params)

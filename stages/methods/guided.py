@@ -48,11 +48,12 @@ class GuidanceTrace:
 
 
 def ray_energy(decode: Callable[[torch.Tensor], torch.Tensor], obs, lambda_f: float, reduction: str,
-               terms: str) -> EnergyFn:
-    """J(x1) = occupancy + lambda_f * free-space term of ray_nll on the decoded logits (per sample)."""
+               terms: str, grid_logits: Callable[[torch.Tensor], torch.Tensor] = lambda logits: logits) -> EnergyFn:
+    """J(x1) = occupancy + lambda_f * free-space term of ray_nll on the decoded logits (per
+    sample), read on the likelihood's grid (``grid_logits``: the decoder's own grid by default)."""
 
     def energy(x1: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        parts = ray_nll_terms(decode(x1), obs, reduction=reduction)
+        parts = ray_nll_terms(grid_logits(decode(x1)), obs, reduction=reduction)
         occ, free = parts["occupancy"], parts["free"]
         total = {"occupancy": occ, "free": lambda_f * free, "both": occ + lambda_f * free}[terms]
         return total, {"occupancy": occ.detach(), "free": free.detach()}

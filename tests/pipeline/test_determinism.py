@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from pipeline.runner import Runner
+from pipeline.experiment import Experiment
 from tests.conftest import compose_config
 
 ICP_DIAGNOSTICS = ("icp_rmse", "icp_fitness")
@@ -13,7 +13,7 @@ bits; every reported metric must match exactly."""
 
 def _metrics(outputs) -> list[dict]:
     cfg = compose_config(["debug=default", f"paths.outputs={outputs}", "tracking.enabled=false"])
-    outcome = Runner(cfg, progress=False).run()
+    outcome = Experiment(cfg, progress=False).run()
     return [{k: v for k, v in row.items() if not k.startswith("time_")} for row in outcome.rows + outcome.prior_rows]
 
 

@@ -1,20 +1,26 @@
 """Cache-key invariances users rely on: sweeps reuse what they do not change."""
 from __future__ import annotations
 
-from pipeline.cache import stage_key
-from stages import align_score, decode, guided_sample, render_observations, sample_prior
+from pipeline.executor import Executor
+from pipeline.context import Context
+from pipeline.cache import Cache
+from pipeline.graph import experiment_graph
 from tests.conftest import compose_config
+
+NODES = {"render": "render_observations", "novel": "novel_views", "prior": "sample_prior", "guided": "sample",
+         "decode": "decode", "score": "align_score"}
+
+
+class _Object:
+    entry = object_id = "obj"
 
 
 def keys(overrides: list[str]) -> dict[str, str]:
-    """All stage keys of one configuration, chained like the runner chains them."""
+    """All node keys of one configuration, resolved by the executor without running anything."""
     cfg = compose_config(overrides)
-    render = stage_key(render_observations.STAGE, cfg, {})
-    prior = stage_key(sample_prior.STAGE, cfg, {"render_observations": render})
-    guided = stage_key(guided_sample.stage_for(cfg), cfg, {"render_observations": render})
-    dec = stage_key(decode.STAGE, cfg, {"sample": guided, "render_observations": render})
-    score = stage_key(align_score.STAGE, cfg, {"decode": dec, "render_observations": render})
-    return {"render": render, "prior": prior, "guided": guided, "decode": dec, "score": score}
+    cfg.backbone.fingerprint = "f" * 64
+    runs = Executor(experiment_graph(cfg), Context(cfg), [_Object()], Cache("/nonexistent")).resolve()
+    return {short: str(runs[node].key) for short, node in NODES.items()}
 
 
 def test_lambda_sweep_reuses_render_and_prior():
@@ -33,7 +39,7 @@ def test_lambda_f_and_cooldown_sweeps_reuse_render_and_prior():
 
 def test_steps_sweep_reuses_observations_only():
     a, b = keys(["sampler.steps=50"]), keys(["sampler.steps=200"])
-    assert a["render"] == b["render"]
+    assert a["render"] == b["render"] and a["novel"] == b["novel"]
     assert a["prior"] != b["prior"] and a["guided"] != b["guided"]
 
 
@@ -55,6 +61,13 @@ def test_single_view_baselines_ignore_observability_but_guidance_does_not():
     assert keys(["observability=low"])["guided"] != keys(["observability=high"])["guided"]
     assert keys(["observability=low"])["render"] == keys(["observability=high"])["render"]
     assert keys(["observability=low"])["prior"] == keys(["observability=high"])["prior"]
+    assert keys(["observability=low"])["novel"] != keys(["observability=high"])["novel"]
+
+
+def test_the_prior_method_is_its_own_baseline_branch():
+    """A run of the baseline method computes nothing its prior branch has not."""
+    k = keys(["method=prior"])
+    assert k["guided"] == k["prior"]
 
 
 def test_integral_floats_share_keys():
@@ -65,15 +78,14 @@ def test_weights_enter_keys_by_content_not_path(tmp_path):
     """Retrained weights never reuse old samples; the same weights at another path do."""
     import shutil
 
-    from pipeline.runner import Runner
+    from pipeline.experiment import Experiment
     from stages.backbones.tiny.backbone import DEFAULT_WEIGHTS
 
     def sampled_keys(weights: str | None) -> tuple[str, str]:
-        cfg = Runner(compose_config(["debug=default", f"paths.outputs={tmp_path}", "tracking.enabled=false",
-                                     f"backbone.weights={weights or 'null'}"]), progress=False).cfg
-        render = stage_key(render_observations.STAGE, cfg, {})
-        return (str(stage_key(sample_prior.STAGE, cfg, {"render_observations": render})),
-                str(stage_key(guided_sample.stage_for(cfg), cfg, {"render_observations": render})))
+        cfg = compose_config(["debug=default", f"paths.outputs={tmp_path}", "tracking.enabled=false",
+                              f"backbone.weights={weights or 'null'}"])
+        runs = Experiment(cfg, progress=False).executor.resolve()
+        return str(runs["sample_prior"].key), str(runs["sample"].key)
 
     copy = tmp_path / "copy.safetensors"
     shutil.copy(DEFAULT_WEIGHTS, copy)

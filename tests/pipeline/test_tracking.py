@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.cache import repo_root
+from pipeline.config import REPO_ROOT
 from pipeline.tracking import (
     PARENT_RUN_ENV,
     PARENT_RUN_FILE,
@@ -136,18 +136,18 @@ def test_mark_stale_runs_kills_only_dead_local_runs(uri: str, client) -> None:
 
 def test_tracking_uri_precedence(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://127.0.0.1:5000")
-    assert resolve_tracking_uri("sqlite:////abs/x.db") == "sqlite:////abs/x.db"
-    assert resolve_tracking_uri("") == "http://127.0.0.1:5000"
-    assert resolve_tracking_uri(None) == "http://127.0.0.1:5000"
+    outputs = tmp_path / "elsewhere"
+    assert resolve_tracking_uri("sqlite:////abs/x.db", outputs) == "sqlite:////abs/x.db"
+    assert resolve_tracking_uri("", outputs) == "http://127.0.0.1:5000"
+    assert resolve_tracking_uri(None, outputs) == "http://127.0.0.1:5000"
     monkeypatch.delenv("MLFLOW_TRACKING_URI")
-    monkeypatch.setattr("pipeline.tracking.repo_root", lambda: tmp_path / "repo")
-    assert resolve_tracking_uri(None) == default_tracking_uri() == f"sqlite:///{tmp_path / 'repo' / 'outputs' / 'mlflow.db'}"
-    assert (tmp_path / "repo" / "outputs").is_dir()
+    assert resolve_tracking_uri(None, outputs) == default_tracking_uri(outputs) == f"sqlite:///{outputs / 'mlflow.db'}"
+    assert outputs.is_dir()
     monkeypatch.chdir(tmp_path)
-    assert resolve_tracking_uri("sqlite:///rel/x.db") == f"sqlite:///{tmp_path / 'rel' / 'x.db'}"
+    assert resolve_tracking_uri("sqlite:///rel/x.db", outputs) == f"sqlite:///{tmp_path / 'rel' / 'x.db'}"
     monkeypatch.setenv("MLFLOW_ALLOW_FILE_STORE", "false")
-    assert resolve_tracking_uri("http://h:1") == "http://h:1" and os.environ["MLFLOW_ALLOW_FILE_STORE"] == "false"
-    assert resolve_tracking_uri(f"file://{tmp_path}") == f"file://{tmp_path}"
+    assert resolve_tracking_uri("http://h:1", outputs) == "http://h:1" and os.environ["MLFLOW_ALLOW_FILE_STORE"] == "false"
+    assert resolve_tracking_uri(f"file://{tmp_path}", outputs) == f"file://{tmp_path}"
     assert os.environ["MLFLOW_ALLOW_FILE_STORE"] == "true"
 
 
@@ -191,7 +191,7 @@ hydra:
 def test_sweep_callback_opens_and_summarises_a_parent_run(uri: str, client, tmp_path: Path) -> None:
     (tmp_path / "app.py").write_text(APP)
     (tmp_path / "config.yaml").write_text(textwrap.dedent(CONFIG.format(uri=uri, root=tmp_path)))
-    env = {**os.environ, "PYTHONPATH": str(repo_root())}
+    env = {**os.environ, "PYTHONPATH": str(REPO_ROOT)}
     env.pop(PARENT_RUN_ENV, None)
     command = [sys.executable, "app.py", "-m", "x=1,2"]
     done = subprocess.run(command, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)

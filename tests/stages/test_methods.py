@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from omegaconf import OmegaConf
 
 from stages.methods.multiview import entropy_weights
 
@@ -26,25 +25,27 @@ def test_equal_attention_gives_equal_weights():
 
 
 def test_guidance_lowers_energy_and_chamfer_relative_to_the_prior(tmp_path):
-    from pipeline.runner import PRIOR_METHOD, Runner
+    from hydra.utils import instantiate
+
+    from pipeline.graph import RENDER, method_config
     from stages.datasets.meshing import load_mesh
     from stages.decode import logits_to_mesh
     from stages.guidance.ray_likelihood import ray_nll
-    from stages.methods.run import observations, sample
+    from stages.methods.ours import likelihood_of, observe
     from stages.metrics.chamfer import evaluate_geometry
-    from tests.conftest import compose_config
+    from tests.conftest import compose_config, observed_inputs
 
     cfg = compose_config(["debug=default", f"paths.outputs={tmp_path}", "sampler.steps=25"])
-    runner = Runner(cfg)
-    _, entries = runner.render()
-    inputs = runner._inputs({o.entry: e for o, e in zip(runner.objects, entries)}, runner.objects, multiview=False)
-    bb = runner.backbone
+    experiment, inputs = observed_inputs(cfg)
+    bb = experiment.context.backbone
+    entries = experiment.executor.runs[RENDER].entries
+    obs = observe(likelihood_of(cfg.guidance), inputs, bb)
     results = {}
-    for name, method in (("prior", OmegaConf.create(PRIOR_METHOD)), ("ours", cfg.method)):
-        latents, _ = sample(bb, method, cfg.sampler, cfg.guidance, inputs, 0, progress=False)
+    for name, method in (("prior", instantiate(method_config("prior"))), ("ours", instantiate(cfg.method))):
+        latents, _ = method.sample(bb, inputs, cfg, progress=False)
         with torch.no_grad():
             logits = bb.decode_logits(latents)
-        energy = ray_nll(logits, observations(bb, inputs), cfg.guidance.lambda_f, "per_ray")
+        energy = ray_nll(logits, obs, cfg.guidance.lambda_f, "per_ray")
         cds = [evaluate_geometry(logits_to_mesh(lg.numpy()), load_mesh(e / "gt.glb"), num_points=3000, icp={"rotation_starts": 1}).metrics["cd"]
                for lg, e in zip(logits, entries)]
         results[name] = (energy, np.mean(cds))

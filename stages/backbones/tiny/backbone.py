@@ -1,13 +1,15 @@
 """The embedded default backbone (``backbone=tiny``) behind the common interface."""
 from __future__ import annotations
 
+import hashlib
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 
-from stages.backbones.base import Backbone, Latent, ViewBatch, cfg_active, cfg_combine
+from stages.backbones.base import Backbone, BackboneSpec, Latent, ViewBatch, cfg_active, cfg_combine
 from stages.backbones.tiny.model import VAE, Conditioning, FlowDiT, TinyConfig
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
@@ -145,3 +147,44 @@ class TinyBackbone(Backbone):
         with torch.no_grad():
             mean, _ = self.vae.encode(grid.to(self.device))
         return (mean - self.mean) / self.std
+
+
+@dataclass
+class TinySpec(BackboneSpec):
+    """The embedded backbone (``backbone=tiny``): weights shipped in the repository.
+
+    Fields: those of :class:`BackboneSpec`; ``weights`` None means the shipped file.
+    """
+
+    name: str = "tiny"
+    batch_size: int = 30
+    attention_layer: int = 2
+
+    @property
+    def path(self) -> Path:
+        """The weights file to load."""
+        return Path(self.weights) if self.weights else DEFAULT_WEIGHTS
+
+    def weights_fingerprint(self) -> str:
+        """sha256 of the weights file (a moved copy of the same weights reuses the cache)."""
+        if not self.path.is_file():
+            raise FileNotFoundError(f"backbone.weights: tiny backbone weights not found at {self.path}; "
+                                    "train them with `python -m pipeline.train`")
+        return hashlib.sha256(self.path.read_bytes()).hexdigest()
+
+    def check(self) -> None:
+        """The device exists and the weights file reads as safetensors of matching grid size."""
+        super().check()
+        try:
+            cfg = weights_config(self.path)
+        except FileNotFoundError:
+            raise
+        except Exception as exc:
+            raise ValueError(f"backbone.weights: {self.path} is not a readable weights file ({exc})") from exc
+        if cfg.grid != self.grid_resolution:
+            raise ValueError(f"backbone.grid_resolution={self.grid_resolution} but the tiny weights at {self.path} "
+                             f"decode to {cfg.grid}^3")
+
+    def load(self) -> TinyBackbone:
+        """The loaded model."""
+        return TinyBackbone.load(self.path, device=self.device)

@@ -1,0 +1,207 @@
+"""The generic stage executor: walks a stage graph in order, each node's entries a cache hit or
+computed in batches, with one progress bar per node counting objects.
+
+It knows no stage by name. A node is an instance of a stage module (see the protocol in
+`pipeline.stage`) with the upstream nodes that feed its needs and the config values it
+replaces (the prior's branch is the sampling stage again, with the baseline method); its key
+is `stage_key` of the module's declaration under the node's config and its upstream keys.
+"""
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import ModuleType
+from typing import Any, Mapping
+
+from omegaconf import DictConfig, OmegaConf, open_dict
+from tqdm import tqdm
+
+from pipeline.cache import Cache, StageKey, stage_key
+from pipeline.context import Context
+from pipeline.stage import Stage
+
+
+@dataclass(frozen=True)
+class Node:
+    """One use of a stage module in a graph.
+
+    Attributes:
+        name: unique in the graph (tags, progress bars, figure folders, `computed.<name>`).
+        module: the stage module (exports STAGE or stage(cfg), compute, load).
+        upstream: the node feeding each of the stage's needs (default: the node named like the need).
+        replace: dotted config keys and the values this node computes under.
+        branch: metric prefix of the results this node leads to ("" for the method, "prior_"
+            for the baseline), or None for nodes every branch shares; labels its figures.
+    """
+
+    name: str
+    module: ModuleType
+    upstream: Mapping[str, str] = field(default_factory=dict)
+    replace: Mapping[str, Any] = field(default_factory=dict)
+    branch: str | None = None
+
+
+@dataclass(frozen=True)
+class Graph:
+    """Nodes in a valid order, and which nodes' artifacts hold each branch's per-object metrics."""
+
+    nodes: tuple[Node, ...]
+    results: Mapping[str, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        """Refuse duplicate names, unknown upstream nodes and nodes used before they run."""
+        seen: set[str] = set()
+        for node in self.nodes:
+            if node.name in seen:
+                raise ValueError(f"graph: duplicate node {node.name!r}")
+            for need, provider in node.upstream.items():
+                if provider not in seen:
+                    raise ValueError(f"graph: node {node.name!r} needs {need!r} from {provider!r}, "
+                                     "which does not run before it")
+            seen.add(node.name)
+        unknown = sorted(set(self.results.values()) - seen)
+        if unknown:
+            raise ValueError(f"graph: result nodes {unknown} are not in the graph")
+
+    def node(self, name: str) -> Node:
+        """The node called ``name``."""
+        for node in self.nodes:
+            if node.name == name:
+                return node
+        raise KeyError(f"graph has no node {name!r}")
+
+
+@dataclass
+class NodeRun:
+    """What one node resolved to: its config, declaration, key, entry folders and computed count."""
+
+    node: Node
+    cfg: DictConfig
+    stage: Stage
+    key: StageKey
+    entries: list[Path]
+    computed: int = 0
+
+
+def declaration(module: ModuleType, cfg: DictConfig) -> Stage:
+    """A stage module's declaration under ``cfg`` (STAGE, or stage(cfg) when it depends on components)."""
+    if hasattr(module, "STAGE"):
+        return module.STAGE
+    return module.stage(cfg)
+
+
+class Executor:
+    """Runs a graph for a list of objects through one cache.
+
+    ``objects`` need an ``entry`` (the per-object folder name) and may be anything else the
+    stages want. Artifacts are loaded once per node and object and released when every node
+    that reads them has run (result nodes keep theirs for the summary).
+    """
+
+    def __init__(self, graph: Graph, ctx: Context, objects: list, cache: Cache) -> None:
+        """Bind a graph to a run: the base context, the objects and the cache."""
+        self.graph, self.ctx, self.objects, self.cache = graph, ctx, list(objects), cache
+        self.runs: dict[str, NodeRun] = {}
+        self._loaded: dict[str, dict[str, Any]] = {}
+        self._readers = {n.name: sum(n.name in self._upstream(m).values() for m in graph.nodes) for n in graph.nodes}
+
+    def _upstream(self, node: Node) -> dict[str, str]:
+        stage = declaration(node.module, self.node_cfg(node))
+        return {need: node.upstream.get(need, need) for need in stage.needs}
+
+    def node_cfg(self, node: Node) -> DictConfig:
+        """The run's config with the node's replacements (the base config itself when none)."""
+        if not node.replace:
+            return self.ctx.cfg
+        cfg = self.ctx.cfg.copy()
+        with open_dict(cfg):
+            for dotted, value in node.replace.items():
+                OmegaConf.update(cfg, dotted, value, merge=False)
+        return cfg
+
+    def resolve(self) -> dict[str, NodeRun]:
+        """Every node's config, declaration, key and entry folders, computing nothing."""
+        runs: dict[str, NodeRun] = {}
+        for node in self.graph.nodes:
+            cfg = self.node_cfg(node)
+            stage = declaration(node.module, cfg)
+            upstream = {need: runs[provider].key for need, provider in self._upstream(node).items()}
+            key = stage_key(stage, cfg, upstream)
+            entries = [self.cache.entry_dir(stage.name, key, o.entry) for o in self.objects]
+            runs[node.name] = NodeRun(node, cfg, stage, key, entries)
+        return runs
+
+    def run(self, progress: bool | None = None) -> dict[str, NodeRun]:
+        """Compute every missing entry of every node, in graph order; returns the node runs."""
+        show = self.ctx.progress if progress is None else progress
+        self.runs = self.resolve()
+        for node in self.graph.nodes:
+            self._run_node(self.runs[node.name], show)
+            for provider in self._upstream(node).values():
+                self._release_if_done(provider)
+        return self.runs
+
+    def _run_node(self, run: NodeRun, show: bool) -> None:
+        stage, objects = run.stage, self.objects
+        missing = set(self.cache.missing(stage, run.key, [o.entry for o in objects]))
+        todo = [(i, o) for i, o in enumerate(objects) if o.entry in missing]
+        run.computed = len(todo)
+        size = max(1, int(OmegaConf.select(run.cfg, stage.batch))) if stage.batch else 1
+        ctx = self.ctx.with_cfg(run.cfg)
+        with tqdm(total=len(objects), initial=len(objects) - len(todo), desc=run.node.name, disable=not show,
+                  unit="object", dynamic_ncols=True) as bar:
+            for start in range(0, len(todo), size):
+                batch = todo[start:start + size]
+                self._compute_batch(run, ctx, [i for i, _ in batch], [o for _, o in batch])
+                bar.update(len(batch))
+
+    def _compute_batch(self, run: NodeRun, ctx: Context, indices: list[int], objects: list) -> None:
+        """One compute call; its entries are published together, or none of them on an error."""
+        upstream = {need: [self.artifact(provider, i) for i in indices]
+                    for need, provider in self._upstream(run.node).items()}
+        with contextlib.ExitStack() as stack:
+            out_dirs = [stack.enter_context(self.cache.writer(run.stage, run.key, o.entry)) for o in objects]
+            try:
+                run.node.module.compute(ctx, objects, upstream, out_dirs)
+            except Exception as exc:
+                names = ", ".join(str(getattr(o, "object_id", o.entry)) for o in objects)
+                exc.add_note(f"while computing {run.node.name} for {names} (nothing of this batch was cached)")
+                raise
+
+    def artifact(self, node_name: str, index: int) -> Any:
+        """The loaded artifact of one object of a node that has run (memoised)."""
+        run = self.runs[node_name]
+        loaded = self._loaded.setdefault(node_name, {})
+        entry = run.entries[index]
+        if entry.name not in loaded:
+            loaded[entry.name] = run.node.module.load(entry)
+        return loaded[entry.name]
+
+    def artifacts(self, node_name: str) -> list[Any]:
+        """Every object's artifact of a node, in object order."""
+        return [self.artifact(node_name, i) for i in range(len(self.objects))]
+
+    def _release_if_done(self, node_name: str) -> None:
+        self._readers[node_name] -= 1
+        if self._readers[node_name] <= 0 and node_name not in self.graph.results.values():
+            self._loaded.pop(node_name, None)
+
+    def rows(self, prefix: str = "") -> list[dict]:
+        """Per-object metrics of a branch: each artifact's ``metrics`` with the object id first."""
+        node = self.graph.results.get(prefix)
+        if node is None or node not in self.runs:
+            return []
+        return [{"object": getattr(o, "object_id", o.entry), **a.metrics}
+                for o, a in zip(self.objects, self.artifacts(node))]
+
+    @property
+    def keys(self) -> dict[str, str]:
+        """Each node's full key."""
+        return {name: str(run.key) for name, run in self.runs.items()}
+
+    @property
+    def computed(self) -> dict[str, int]:
+        """How many entries each node computed (0 everywhere for a fully cached run)."""
+        return {name: run.computed for name, run in self.runs.items()}
+

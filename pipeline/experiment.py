@@ -1,0 +1,69 @@
+"""One experiment made ready before any work: config validated, components checked, the
+backbone's fingerprint and the user's observation files hashed into the config, the dataset's
+objects listed, and the stage graph bound to the cache."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from hydra.utils import instantiate
+from omegaconf import DictConfig, open_dict
+
+from pipeline.cache import Cache, sweep_stale_tmp
+from pipeline.context import Context
+from pipeline.executor import Executor, Graph
+from pipeline.graph import BASELINE_PREFIX, METHOD_PREFIX, experiment_graph
+from pipeline.validate import validate
+from stages.datasets.loaders import ObjectSpec, load_dataset
+from stages.observations import files_digest, observation_file
+
+
+@dataclass
+class Outcome:
+    """What an experiment produced: per-object metrics of the method and of the baseline, each
+    node's key and how many entries each node computed."""
+
+    rows: list[dict]
+    prior_rows: list[dict]
+    keys: dict[str, str]
+    computed: dict[str, int]
+
+
+class Experiment:
+    """A validated experiment: its config, objects, graph and executor."""
+
+    def __init__(self, cfg: DictConfig, progress: bool = True, graph: Graph | None = None) -> None:
+        """Validate and prepare everything that can fail before the first stage runs."""
+        validate(cfg)
+        self.cfg = cfg
+        d = cfg.dataset
+        self.objects: list[ObjectSpec] = load_dataset(d.name, d.root, d.num_objects, d.base_seed, d.mesh_resolution,
+                                                      d.extent, list(d.objects) if d.objects else None)
+        spec = instantiate(cfg.backbone)
+        spec.check()
+        with open_dict(cfg):
+            cfg.backbone.fingerprint = spec.weights_fingerprint()
+        self._hash_observation_files()
+        sweep_stale_tmp(cfg.paths.cache)
+        self.graph = graph or experiment_graph(cfg)
+        self.executor = Executor(self.graph, Context(cfg, progress), self.objects, Cache(cfg.paths.cache))
+
+    def _hash_observation_files(self) -> None:
+        """With observations=files: every object's file found, and their content hashed into the
+        config (what the sampling stage's key reads), before any work."""
+        obs = self.cfg.observations
+        if obs.source != "files":
+            return
+        files = [observation_file(obs.root, o.object_id) for o in self.objects]
+        with open_dict(self.cfg):
+            self.cfg.observations.content_sha256 = files_digest(files)
+
+    @property
+    def context(self) -> Context:
+        """The experiment's context (config and shared resources such as the backbone)."""
+        return self.executor.ctx
+
+    def run(self) -> Outcome:
+        """Run (or reuse) every node; the method's and the baseline's per-object metrics."""
+        ex = self.executor
+        ex.run()
+        return Outcome(ex.rows(METHOD_PREFIX), ex.rows(BASELINE_PREFIX), ex.keys, ex.computed)

@@ -1,0 +1,52 @@
+"""What a method receives for one object: the level's conditioning views, its observed rays
+(simulated from the rendered depth, or the user's own files) and its seeded initial noise."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from omegaconf import DictConfig
+
+from stages.observations import RaySet, from_views, load_user_observation, observation_file
+from stages.rendering.cameras import Camera
+from stages.seeding import noise_seed
+
+
+@dataclass
+class ObjectInputs:
+    """One object's inputs to a method: conditioning views (V, H, W, ...), their cameras, the
+    observed rays of the whole level (None for methods that never read them) and the noise."""
+
+    rgb: np.ndarray
+    mask: np.ndarray
+    depth: np.ndarray
+    cameras: list[Camera]
+    rays: RaySet | None
+    noise: torch.Tensor
+
+
+def level_rays(cfg: DictConfig, object_id: str, views, seed: int) -> RaySet:
+    """The observed rays of the level's views: the user's file with observations=files, else
+    the rendered depth back-projected (with render.depth_noise and render.pixel_stride), plus
+    the rays of pixels that saw nothing (background)."""
+    if cfg.observations.source == "files":
+        return load_user_observation(observation_file(cfg.observations.root, object_id))
+    r = cfg.render
+    return from_views(views.depth, views.cameras, list(range(cfg.observability.num_views)), r.depth_noise,
+                      r.pixel_stride, seed, background=True)
+
+
+def object_inputs(cfg: DictConfig, object_id: str, views, backbone, num_views: int, with_rays: bool) -> ObjectInputs:
+    """Inputs of one object: its first ``num_views`` views, rays if asked, noise from its own seed."""
+    seed = noise_seed(cfg.seed, object_id)
+    keep = list(range(num_views))
+    return ObjectInputs(rgb=views.rgb[keep], mask=views.mask[keep], depth=views.depth[keep],
+                        cameras=[views.cameras[i] for i in keep],
+                        rays=level_rays(cfg, object_id, views, seed) if with_rays else None,
+                        noise=object_noise(backbone, seed))
+
+
+def object_noise(backbone, seed: int) -> torch.Tensor:
+    """The initial noise of one object from its own seed (independent of batching)."""
+    return backbone.noise(1, torch.Generator().manual_seed(seed))["shape"][0]

@@ -1,0 +1,72 @@
+"""Stage "sample": shape latents of the configured method for a batch of objects.
+
+Its reads depend on the method (`Method.reads`): a baseline's key holds no guidance setting
+(a lambda sweep never re-runs MV-SAM3D) and single-view methods that ignore the observation
+do not depend on the observability level. The prior's branch of an experiment is this stage
+again with the baseline method, so a run of `method=prior` reuses those entries.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from hydra.utils import instantiate
+from omegaconf import DictConfig
+
+from pipeline.stage import Stage
+from stages.inputs import object_inputs
+
+BASE_READS = ("method", "backbone.name", "backbone.fingerprint", "backbone.grid_resolution",
+              "sampler.rescale_t", "sampler.cfg_strength", "sampler.cfg_interval", "seed")
+
+
+@dataclass
+class Sample:
+    """One object's final shape tokens (L^3, C), its guidance trace and how many views conditioned it."""
+
+    latent: np.ndarray
+    trace: dict
+    views_used: int
+
+
+def stage(cfg: DictConfig) -> Stage:
+    """The declaration under the configured method."""
+    method = instantiate(cfg.method)
+    reads = BASE_READS + (("sampler.steps",) if method.uses_steps() else ()) + method.reads(cfg)
+    return Stage(name="sample", version=1, reads=reads, needs=("render_observations",),
+                 writes=("latent.npy", "trace.json", "views_used.json"), batch="backbone.batch_size",
+                 doc="Shape latents of the configured method (ours, a baseline, or the prior's branch).")
+
+
+def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
+    """Sample the batch; a non-finite latent is an error (nothing of the batch is cached)."""
+    cfg, backbone = ctx.cfg, ctx.backbone
+    method = instantiate(cfg.method)
+    inputs = [object_inputs(cfg, spec.object_id, views, backbone, method.num_views(cfg), method.uses_rays)
+              for spec, views in zip(objects, upstream["render_observations"])]
+    latents, traces = method.sample(backbone, inputs, cfg, ctx.progress)
+    latents = latents.numpy()
+    bad = [spec.object_id for spec, z in zip(objects, latents) if not np.isfinite(z).all()]
+    if bad:
+        raise ValueError(f"method {method.name} produced non-finite latents for {bad}; "
+                                 "check the guidance weights (guidance.lambda_g, guidance.lambda_f)")
+    for inp, latent, trace, out in zip(inputs, latents, traces, out_dirs):
+        np.save(out / "latent.npy", latent)
+        (out / "trace.json").write_text(json.dumps(trace))
+        (out / "views_used.json").write_text(json.dumps(len(inp.cameras)))
+
+
+def load(entry: Path) -> Sample:
+    """Read an entry back."""
+    return Sample(np.load(entry / "latent.npy"), json.loads((entry / "trace.json").read_text()),
+                  int(json.loads((entry / "views_used.json").read_text())))
+
+
+def run_figures(samples: list[Sample], out_dir: Path) -> list[Path]:
+    """The guidance trace of the run (energy terms, gradient and velocity norms against t)."""
+    from stages.metrics.figures import trace_plot
+
+    plot = trace_plot([s.trace for s in samples], out_dir / "guidance_trace.png")
+    return [plot] if plot else []
