@@ -7,7 +7,7 @@ bench:
   repeats: 7            # timed repetitions of each step measurement (median reported; this 2-core machine varies by ~10 % between runs)
   objects: 8            # evaluation objects used for the method and scoring timings
   method_steps: 50      # sampling steps for the per-method timings
-  methods: [prior, spacecontrol, mv, ours, ours_mv]
+  methods: [prior, spacecontrol, mv, tto, ours, ours_mv]
 tracking:
   enabled: false
 hydra:

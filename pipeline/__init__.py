@@ -1,1 +1,4 @@
-"""obsguide plumbing: Hydra entry point, stage runner, cache, tracking, report, benchmark."""
+"""obsguide plumbing: the Hydra entry points, the stage executor, the cache and MLflow tracking."""
+from pipeline.config import check_address_space
+
+check_address_space()

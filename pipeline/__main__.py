@@ -13,7 +13,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from pipeline import config as _config  # noqa: F401  (registers ${repo_root:})
-from pipeline.summary import aggregate, format_summary
+from pipeline.summary import aggregate, format_summary, observation_line, observation_totals
 
 KNOBS = ("method.name", "backbone.name", "dataset.name", "observability.name", "guidance.lambda_g",
          "guidance.likelihood", "guidance.through_network", "score.num_points", "render.novel_views", "render.novel_min_angle",
@@ -63,15 +63,17 @@ def run_job(cfg: DictConfig) -> dict:
     from pipeline.callbacks import job_parent_run
     from pipeline.experiment import Experiment
     from pipeline.run_logging import log_experiment
-    from pipeline.tracking import JobRun, resolve_tracking_uri
+    from pipeline.tracking import JobRun, check_tracking_uri, resolve_tracking_uri
 
     experiment = Experiment(cfg)
+    parent = job_parent_run()
+    uri = (parent or {}).get("uri") or resolve_tracking_uri(cfg.tracking.uri, cfg.paths.outputs)
+    if cfg.tracking.enabled:
+        check_tracking_uri(uri)
     signal.signal(signal.SIGTERM, _interrupt)
     signal.signal(signal.SIGINT, _interrupt)
     torch.set_num_threads(cfg.threads)
     name = _job_name()
-    parent = job_parent_run()
-    uri = (parent or {}).get("uri") or resolve_tracking_uri(cfg.tracking.uri, cfg.paths.outputs)
     experiment_name = (parent or {}).get("experiment") or cfg.tracking.experiment
     run = None
     if cfg.tracking.enabled:
@@ -84,6 +86,7 @@ def run_job(cfg: DictConfig) -> dict:
         _raise_if_interrupted()
         metrics = aggregate(outcome.rows) | aggregate(outcome.prior_rows, "prior_")
         metrics.update({f"computed.{k}": float(v) for k, v in outcome.computed.items()})
+        metrics.update(observation_totals(experiment.observation_counts))
         note = _perceptual_note(experiment)
         if run is not None:
             figures = log_experiment(run, experiment, outcome, metrics)
@@ -95,6 +98,8 @@ def run_job(cfg: DictConfig) -> dict:
             run.end("KILLED" if isinstance(exc, KeyboardInterrupt) else "FAILED")
         raise
     print(format_summary(metrics, note))
+    if experiment.observation_counts:
+        print(observation_line(experiment.observation_counts))
     if run is not None:
         print(f"MLflow run {run.run_id} in experiment '{experiment_name}' at {uri}")
         if figures:

@@ -1,6 +1,7 @@
 """Hydra/OmegaConf setup shared by every entry point."""
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 from omegaconf import OmegaConf
@@ -16,3 +17,22 @@ def register_resolvers() -> None:
 
 
 register_resolvers()
+
+
+MIN_ADDRESS_SPACE_GIB = 6
+"""torch and open3d reserve address space at import: under `ulimit -v 3G` importing torch aborts
+(std::bad_alloc) and 4 GiB fails inside open3d; 6 GiB works (measured)."""
+
+
+def check_address_space(minimum_gib: float = MIN_ADDRESS_SPACE_GIB) -> None:
+    """Exit with a clear message (code 2) when the process may not map enough virtual memory,
+    instead of letting `import torch` abort. The `pipeline` package calls it on import, before
+    any entry point imports torch."""
+    import resource
+
+    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    if soft != resource.RLIM_INFINITY and soft < minimum_gib * 2**30:
+        print(f"error: the virtual-memory limit (ulimit -v) is {soft / 2**30:.1f} GiB; obsguide needs at least "
+              f"{minimum_gib} GiB of address space (torch and open3d reserve it at import). Raise it, e.g. "
+              "`ulimit -v unlimited`, and run again.", file=sys.stderr)
+        raise SystemExit(2)

@@ -13,8 +13,8 @@ from pipeline.context import Context
 from pipeline.executor import Executor, Graph
 from pipeline.graph import BASELINE_PREFIX, METHOD_PREFIX, experiment_graph
 from pipeline.validate import validate
-from stages.datasets.loaders import ObjectSpec, load_dataset
-from stages.observations import files_digest, observation_file
+from stages.datasets.loaders import ObjectSpec
+from stages.observations import files_digest, load_user_observation, observation_file
 
 
 @dataclass
@@ -35,9 +35,7 @@ class Experiment:
         """Validate and prepare everything that can fail before the first stage runs."""
         validate(cfg)
         self.cfg = cfg
-        d = cfg.dataset
-        self.objects: list[ObjectSpec] = load_dataset(d.name, d.root, d.num_objects, d.base_seed, d.mesh_resolution,
-                                                      d.extent, list(d.objects) if d.objects else None)
+        self.objects: list[ObjectSpec] = instantiate(cfg.dataset, _convert_="all").load()
         spec = instantiate(cfg.backbone)
         spec.check()
         with open_dict(cfg):
@@ -48,14 +46,18 @@ class Experiment:
         self.executor = Executor(self.graph, Context(cfg, progress), self.objects, Cache(cfg.paths.cache))
 
     def _hash_observation_files(self) -> None:
-        """With observations=files: every object's file found, and their content hashed into the
-        config (what the sampling stage's key reads), before any work."""
+        """With observations=files: every object's file found, read and checked (what was dropped
+        is counted per file), and their content hashed into the config (what the sampling
+        stage's key reads), before any work."""
         obs = self.cfg.observations
+        self.observation_counts: dict[str, dict[str, int]] = {}
         if obs.source != "files":
             return
         files = [observation_file(obs.root, o.object_id) for o in self.objects]
         with open_dict(self.cfg):
             self.cfg.observations.content_sha256 = files_digest(files)
+        for spec, path in zip(self.objects, files):
+            self.observation_counts[spec.object_id] = {"file": path.name, **load_user_observation(path).counts()}
 
     @property
     def context(self) -> Context:

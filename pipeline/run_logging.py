@@ -53,6 +53,9 @@ def log_experiment(run, experiment: Experiment, outcome: Outcome, metrics: dict)
     if outcome.prior_rows:
         run.log_text(per_object_csv(outcome.prior_rows), "per_object_prior.csv")
     run.log_text(OmegaConf.to_yaml(experiment.cfg), "config.yaml")
+    if experiment.observation_counts:
+        run.log_text(per_object_csv([{"object": o, **c} for o, c in experiment.observation_counts.items()]),
+                     "observations.csv")
     with tempfile.TemporaryDirectory() as tmp:
         pages = figure_pages(experiment, Path(tmp))
         if pages:

@@ -79,3 +79,20 @@ def format_summary(metrics: dict[str, float], note: str) -> str:
     if note:
         lines.append(note)
     return "\n".join(lines)
+
+
+def observation_totals(counts: dict[str, dict]) -> dict[str, float]:
+    """Totals over the user's observation files of the rays kept and the inputs dropped."""
+    keys = sorted({k for c in counts.values() for k, v in c.items() if isinstance(v, int)})
+    return {f"observations.{k}": float(sum(c.get(k, 0) for c in counts.values())) for k in keys}
+
+
+def observation_line(counts: dict[str, dict]) -> str:
+    """One summary line about the user's observation files ('' when the observations were rendered)."""
+    if not counts:
+        return ""
+    t = observation_totals(counts)
+    worst = max(counts.items(), key=lambda kv: kv[1].get("dropped_nonfinite", 0) + kv[1].get("dropped_invalid_depth", 0))
+    return (f"observation files: {int(t['observations.rays'])} rays kept; dropped {int(t['observations.dropped_nonfinite'])} "
+            f"non-finite points and {int(t['observations.dropped_invalid_depth'])} negative or non-finite depth pixels "
+            f"(most in {worst[1]['file']}; per file: observations.csv)")

@@ -12,6 +12,8 @@ Hydra sweep dir and sets PARENT_RUN_ENV in the launching process before any job 
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import logging
 import math
@@ -83,6 +85,23 @@ def resolve_tracking_uri(configured: str | None, outputs: str | os.PathLike[str]
     return default_tracking_uri(outputs)
 
 
+def check_tracking_uri(uri: str, timeout_s: float = 3.0) -> None:
+    """Fail within seconds, naming the URI, when an MLflow server URI has no server behind it
+    (MLflow's own client retries for minutes before it gives up)."""
+    import urllib.error
+    import urllib.request
+
+    if not uri.startswith(("http://", "https://")):
+        return
+    try:
+        with urllib.request.urlopen(uri.rstrip("/") + "/health", timeout=timeout_s) as answer:
+            answer.read()
+    except (OSError, ValueError) as exc:
+        raise RuntimeError(f"tracking.uri={uri}: no MLflow server answers at {uri}/health ({exc}); start one "
+                           f"(mlflow server --host 127.0.0.1 --port ...), fix the URI, or leave tracking.uri unset "
+                           f"for the SQLite store in paths.outputs") from exc
+
+
 def _is_lock_error(exc: BaseException) -> bool:
     """Whether an exception is SQLite contention (worth retrying), judged by its text."""
     text = str(exc).lower()
@@ -111,13 +130,75 @@ def call_with_retry(fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
 
 @lru_cache(maxsize=8)
 def _client(uri: str) -> MlflowClient:
-    """One MlflowClient per URI per process; a sqlite file's folder is created first."""
+    """One MlflowClient per URI per process.
+
+    A SQLite store is opened under an exclusive lock on ``<db>.lock``: opening a new store
+    creates its tables (alembic migrations), and two processes doing that at once corrupt it.
+    A store left half-built by a failed creation (a full disk, a killed process) that holds no
+    run is moved aside to ``<db>.broken-<time>`` and created again; one that holds runs is
+    refused with what to do.
+    """
     from mlflow import MlflowClient
 
     path = _sqlite_path(uri)
-    if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-    return call_with_retry(MlflowClient, tracking_uri=uri)
+    if path is None:
+        return call_with_retry(MlflowClient, tracking_uri=uri)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with _store_lock(path):
+        try:
+            return call_with_retry(MlflowClient, tracking_uri=uri)
+        except Exception as exc:
+            _recover_half_built_store(path, exc)
+            return call_with_retry(MlflowClient, tracking_uri=uri)
+
+
+@contextlib.contextmanager
+def _store_lock(path: Path):
+    """Exclusive advisory lock beside a SQLite store (the lock file is never deleted)."""
+    fd = os.open(f"{path}.lock", os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
+
+
+def _stored_runs(path: Path) -> int:
+    """How many runs a SQLite store holds (0 when it has no runs table or cannot be read)."""
+    import sqlite3
+
+    try:
+        with contextlib.closing(sqlite3.connect(f"file:{path}?mode=ro", uri=True)) as db:
+            tables = {row[0] for row in db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+            return int(db.execute("SELECT COUNT(*) FROM runs").fetchone()[0]) if "runs" in tables else 0
+    except sqlite3.Error:
+        return 0
+
+
+def _forget_engines(path: Path) -> None:
+    """Close MLflow's cached SQLAlchemy engines of a store file, so that reopening it reads the
+    new file (MLflow keeps one engine per URI for the life of the process)."""
+    from mlflow.store.tracking.sqlalchemy_store import SqlAlchemyStore
+
+    engines = getattr(SqlAlchemyStore, "_engine_map", {})
+    for uri in [u for u in engines if _sqlite_path(u) == path]:
+        engines.pop(uri).dispose()
+
+
+def _recover_half_built_store(path: Path, exc: Exception) -> None:
+    """Move aside a store whose creation failed (it holds no run), or raise saying what to do."""
+    if not path.exists():
+        raise exc
+    runs = _stored_runs(path)
+    if runs:
+        raise RuntimeError(f"MLflow store {path} (holding {runs} runs) cannot be opened: {exc}. If a migration was "
+                           f"interrupted (full disk, killed process), free space and run `mlflow db upgrade "
+                           f"sqlite:///{path}`, or restore a backup; to start afresh, move the file aside.") from exc
+    _forget_engines(path)
+    aside = path.with_name(f"{path.name}.broken-{time.strftime('%Y%m%d-%H%M%S')}")
+    os.replace(path, aside)
+    _log.warning("MLflow store %s could not be opened (%s) and held no run: moved aside to %s, creating it again",
+                 path, exc, aside)
 
 
 def _artifact_location(uri: str, experiment: str) -> str | None:

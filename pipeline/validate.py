@@ -78,6 +78,10 @@ def _named(cfg: DictConfig, choice: str, table: str) -> Any:
 
 def validate(cfg: DictConfig) -> None:
     """Raise ConfigError naming the first bad key."""
+    missing = sorted(OmegaConf.missing_keys(cfg))
+    if missing:
+        raise ConfigError(f"{missing[0]} is required (its default is ???): give it on the command line, "
+                          f"e.g. {missing[0]}=/path/to/data")
     finite_floats(cfg)
     for key in NON_NEGATIVE:
         _number(cfg, key)

@@ -24,6 +24,12 @@ class RaySet:
     dropped_nonfinite: int = 0
     background_origins: np.ndarray | None = None
     background_dirs: np.ndarray | None = None
+    dropped_invalid_depth: int = 0
+
+    def counts(self) -> dict[str, int]:
+        """How many rays were kept and how many inputs were dropped, by reason."""
+        return {"rays": len(self), "dropped_nonfinite": self.dropped_nonfinite,
+                "dropped_invalid_depth": self.dropped_invalid_depth}
 
     def __post_init__(self) -> None:
         if self.origins.shape != self.points.shape or self.points.ndim != 2 or self.points.shape[1] != 3:
@@ -107,6 +113,10 @@ def load_user_observation(path: str | Path) -> RaySet:
     return rays
 
 
+MAX_INVALID_DEPTH_FRACTION = 0.5
+"""A depth view with more than this fraction of negative or non-finite pixels is refused."""
+
+
 def _read_observation(path: Path) -> RaySet:
     if path.suffix == ".npz":
         with np.load(path) as data:
@@ -114,20 +124,43 @@ def _read_observation(path: Path) -> RaySet:
             if points.ndim != 2 or points.shape[1] != 3:
                 raise ValueError(f"points must be (N, 3), got {points.shape}")
             if "origins" in data:
-                origins = data["origins"]
+                origins = np.asarray(data["origins"], np.float64)
+                if origins.shape != points.shape:
+                    raise ValueError(f"origins {origins.shape} and points {points.shape} differ: give one origin "
+                                     "per point, or a single `origin` (3,)")
             else:
                 origins = np.broadcast_to(np.asarray(data["origin"], np.float64).reshape(3), points.shape)
         return clean(origins, points)
     if path.suffix != ".json":
         raise ValueError("expected a .npz point file or a .json list of depth views")
     spec = json.loads(path.read_text())
-    depths, cams = [], []
-    for view in spec["views"]:
-        depth = np.load(path.parent / view["depth"])
+    depths, cams, invalid = [], [], 0
+    for k, view in enumerate(spec["views"]):
+        depth, bad = _depth_view(path.parent / view["depth"], k)
         cams.append(Camera.from_dict({"K": view["K"], "cam_to_world": view["cam_to_world"],
                                       "width": depth.shape[1], "height": depth.shape[0]}))
         depths.append(depth)
-    return from_views(np.stack(depths), cams, list(range(len(cams))))
+        invalid += bad
+    if len({d.shape for d in depths}) > 1:
+        raise ValueError(f"depth views have different sizes {sorted({d.shape for d in depths})}")
+    rays = from_views(np.stack(depths), cams, list(range(len(cams))))
+    rays.dropped_invalid_depth = invalid
+    return rays
+
+
+def _depth_view(path: Path, index: int) -> tuple[np.ndarray, int]:
+    """One view's z-depth with negative and non-finite pixels set to 0 (no reading), and their count;
+    a view that is mostly invalid is refused."""
+    if not path.is_file():
+        raise FileNotFoundError(f"view {index}: depth file {path} not found")
+    depth = np.asarray(np.load(path), np.float64)
+    if depth.ndim != 2:
+        raise ValueError(f"view {index}: depth {path.name} must be (H, W), got {depth.shape}")
+    bad = ~np.isfinite(depth) | (depth < 0)
+    if bad.mean() > MAX_INVALID_DEPTH_FRACTION:
+        raise ValueError(f"view {index}: {int(bad.sum())} of {depth.size} pixels of {path.name} are negative or "
+                         "non-finite (0 means no reading); is it a depth map in metres?")
+    return np.where(bad, 0.0, depth), int(bad.sum())
 
 
 def inside_cube(points: np.ndarray) -> np.ndarray:
@@ -155,8 +188,12 @@ def files_digest(paths: list[Path]) -> str:
         digest.update(path.name.encode())
         digest.update(path.read_bytes())
         if path.suffix == ".json":
-            for view in json.loads(path.read_text()).get("views", []):
-                digest.update((path.parent / view["depth"]).read_bytes())
+            try:
+                views = json.loads(path.read_text()).get("views", [])
+                for view in views:
+                    digest.update((path.parent / view["depth"]).read_bytes())
+            except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
+                raise ValueError(f"observation file {path}: {err}") from err
     return digest.hexdigest()
 
 

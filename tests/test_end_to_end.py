@@ -14,8 +14,9 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def run_pipeline(args: list[str], tmp: Path, module: str = "pipeline") -> subprocess.CompletedProcess:
-    """Run `python -m <module> <args>` with outputs and tracking under ``tmp``."""
-    env = dict(os.environ, PYOPENGL_PLATFORM="egl", MLFLOW_TRACKING_URI=f"sqlite:///{tmp}/mlflow.db")
+    """Run `python -m <module> <args>` with outputs under ``tmp``; with tracking.uri unset the
+    MLflow store is ``tmp/mlflow.db`` (the default store lives in paths.outputs)."""
+    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"} | {"PYOPENGL_PLATFORM": "egl"}
     return subprocess.run([sys.executable, "-m", module, f"paths.outputs={tmp}", *args], cwd=REPO, env=env,
                           capture_output=True, text=True, timeout=900)
 
@@ -101,7 +102,7 @@ def test_interrupted_sweep_resumes_without_recomputing_finished_entries(tmp_path
     """Kill a 2-job multirun once the first job's samples exist, run the same command again:
     it finishes, reuses every complete entry, and no run is left RUNNING. A SIGKILLed writer
     cannot clean up its temp folder; it is never read as an entry (and is swept after an hour)."""
-    env = dict(os.environ, PYOPENGL_PLATFORM="egl", MLFLOW_TRACKING_URI=f"sqlite:///{tmp_path}/mlflow.db")
+    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"} | {"PYOPENGL_PLATFORM": "egl"}
     sweep = ["debug=default", "sampler.steps=30", "guidance.lambda_g=1,2", "-m"]
     proc = subprocess.Popen([sys.executable, "-m", "pipeline", f"paths.outputs={tmp_path}", *sweep], cwd=REPO, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

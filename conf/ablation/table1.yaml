@@ -8,5 +8,5 @@ hydra:
   mode: MULTIRUN
   sweeper:
     params:
-      method: prior,matching_cond,mv,mv_matching_cond,spacecontrol,ours,ours_mv
+      method: prior,matching_cond,mv,mv_matching_cond,spacecontrol,tto,ours,ours_mv
       observability: low,medium,high

@@ -1,7 +1,8 @@
 # GSO-30 in its on-disk format: <root>/<name>/meshes/model.obj (+ texture), z up, metres.
+_target_: stages.datasets.loaders.GSO30
 name: gso30
 root: ???             # required: dataset.root=/path/to/gso
-num_objects: 30
+num_objects: null     # all 30
 base_seed: 0
 mesh_resolution: 0    # unused (real meshes)
 extent: 0.9

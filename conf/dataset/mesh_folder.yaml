@@ -1,4 +1,6 @@
-# Any folder of meshes: every sub-folder holding one mesh file (obj/glb/ply/stl) is an object.
+# Any folder of meshes: every sub-folder holding one mesh file (obj/glb/ply/stl/off) is an object,
+# named after the sub-folder (any name, spaces and non-ASCII letters included).
+_target_: stages.datasets.loaders.MeshFolder
 name: mesh_folder
 root: ???             # required: dataset.root=/path/to/folder
 num_objects: null     # all objects

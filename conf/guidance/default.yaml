@@ -10,6 +10,9 @@ posterior_max: 10.0        # clip of (1 - t) / t for the posterior schedule
 reduction: per_ray         # sum | mean | per_ray (docs/guidance.md: which one the lambdas refer to)
 terms: both                # both | occupancy | free
 through_network: true      # gradient through the velocity network (paper) or skip its Jacobian
+inner_steps: 1             # gradient steps per sampling step sharing lambda_g(t) (Jacobian-free only)
+final_steps: 0             # plain gradient steps on the final latent against the energy (final projection)
+final_lr: 100.0            # their step size
 normalize_grad: false      # rescale the gradient to the velocity's norm
 background_rays: false     # rays that see no surface as free-space evidence
 free_margin: 1.0           # voxel likelihood: voxels before the surface point not claimed free (0 = the paper's)

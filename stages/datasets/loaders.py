@@ -1,12 +1,17 @@
 """Datasets as lists of objects: the embedded benchmark, GSO-30 on disk, any mesh folder.
 
+Each dataset is a component instantiated from ``conf/dataset/<name>.yaml`` (``_target_``).
 Every loader validates its objects before any work starts (missing folder, unreadable,
 empty or face-less mesh: a MeshError naming the file) and returns canonical meshes
-([-0.5, 0.5]^3, z up) through one normalisation.
+([-0.5, 0.5]^3, z up) through one normalisation. Object ids may be any text (a folder
+called ``my chair ü`` is the object ``my chair ü``); the cache folder of an object is a
+safe slug of its id plus a hash, so ids never have to be valid file names.
 """
 from __future__ import annotations
 
 import hashlib
+import re
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -32,8 +37,15 @@ class ObjectSpec:
 
     @property
     def entry(self) -> str:
-        """Cache entry name: id plus source fingerprint, so edited sources never hit stale entries."""
-        return f"{self.object_id}-{self.fingerprint[:10]}"
+        """Cache entry name: the id as a safe slug plus the source fingerprint (edited sources never
+        hit stale entries); an id that is not already a safe name also gets a hash of itself."""
+        slug = _UNSAFE.sub("_", self.object_id)[:80] or "object"
+        if slug != self.object_id or slug.startswith("."):
+            slug = f"{slug.lstrip('.') or 'object'}_{hashlib.sha256(self.object_id.encode()).hexdigest()[:8]}"
+        return f"{slug}-{self.fingerprint[:10]}"
+
+
+_UNSAFE = re.compile(r"[^A-Za-z0-9_.+=-]")
 
 
 def _file_fingerprint(paths: list[Path]) -> str:
@@ -101,23 +113,86 @@ def _existing_dir(root: str | Path | None) -> Path:
     return path
 
 
-def load_dataset(name: str, root: str | None, num_objects: int | None, base_seed: int, mesh_resolution: int,
-                 extent: float, objects: list[str] | None = None) -> list[ObjectSpec]:
-    """Objects of a dataset by name, optionally restricted to ``objects`` and the first ``num_objects``."""
-    if name == "synthetic30":
-        specs = synthetic30(num_objects or 30, base_seed, mesh_resolution, extent)
-    elif name == "gso30":
-        specs = gso30(root, extent)
-    elif name == "mesh_folder":
-        specs = mesh_folder(root, extent)
-    else:
-        raise ValueError(f"unknown dataset {name!r} (synthetic30, gso30, mesh_folder)")
-    if objects:
-        known = {s.object_id for s in specs}
-        unknown = [o for o in objects if o not in known]
-        if unknown:
-            raise ValueError(f"dataset.objects names unknown objects: {unknown}")
-        specs = [s for s in specs if s.object_id in objects]
-    if num_objects is not None and name != "synthetic30":
-        specs = specs[:num_objects]
-    return specs
+@dataclass
+class Dataset(ABC):
+    """A set of objects, selected by ``objects`` then cut to the first ``num_objects``.
+
+    Fields:
+        name: the dataset's name in tables and run names.
+        root: its folder (datasets read from disk).
+        num_objects: how many objects to use (None: all); more than the dataset holds is an error.
+        base_seed: seed stream of generated objects (0: the evaluation objects, 1: validation).
+        mesh_resolution: marching-cubes resolution of generated meshes.
+        extent: largest bounding-box side of every object in the canonical cube.
+        objects: optional list of object ids to keep.
+    """
+
+    name: str
+    root: str | None = None
+    num_objects: int | None = None
+    base_seed: int = 0
+    mesh_resolution: int = 96
+    extent: float = 0.9
+    objects: list[str] | None = None
+
+    @abstractmethod
+    def all_objects(self) -> list[ObjectSpec]:
+        """Every object of the dataset, validated."""
+
+    def load(self) -> list[ObjectSpec]:
+        """The selected objects (``objects``, then the first ``num_objects``)."""
+        specs = self.all_objects()
+        if self.objects:
+            known = {s.object_id for s in specs}
+            unknown = [o for o in self.objects if o not in known]
+            if unknown:
+                raise ValueError(f"dataset.objects names unknown objects: {unknown}")
+            specs = [s for s in specs if s.object_id in self.objects]
+        if self.num_objects is not None:
+            if not 1 <= self.num_objects <= len(specs):
+                raise ValueError(f"dataset.num_objects={self.num_objects}: dataset {self.name} has {len(specs)} "
+                                 f"objects{' (after dataset.objects)' if self.objects else ''}; choose 1 to {len(specs)}")
+            specs = specs[: self.num_objects]
+        return specs
+
+
+@dataclass
+class Synthetic30(Dataset):
+    """The embedded benchmark: 30 procedural household objects (generated, deterministic).
+
+    Fields: those of :class:`Dataset`.
+    """
+
+    name: str = "synthetic30"
+
+    def all_objects(self) -> list[ObjectSpec]:
+        """The 30 objects of the seed stream ``base_seed``."""
+        return synthetic30(30, self.base_seed, self.mesh_resolution, self.extent)
+
+
+@dataclass
+class GSO30(Dataset):
+    """GSO-30 in its on-disk format: <root>/<name>/meshes/model.obj for the 30 GSO-30 names.
+
+    Fields: those of :class:`Dataset`.
+    """
+
+    name: str = "gso30"
+
+    def all_objects(self) -> list[ObjectSpec]:
+        """The 30 GSO objects under ``root``."""
+        return gso30(self.root, self.extent)
+
+
+@dataclass
+class MeshFolder(Dataset):
+    """Any folder of meshes: every sub-folder holding one mesh file is an object.
+
+    Fields: those of :class:`Dataset`.
+    """
+
+    name: str = "mesh_folder"
+
+    def all_objects(self) -> list[ObjectSpec]:
+        """The objects under ``root``, in folder-name order."""
+        return mesh_folder(self.root, self.extent)

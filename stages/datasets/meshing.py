@@ -39,7 +39,22 @@ def load_mesh(path: str | Path) -> trimesh.Trimesh:
         raise MeshError(f"mesh {path} has no faces")
     if not np.all(np.isfinite(loaded.vertices)):
         raise MeshError(f"mesh {path} has non-finite vertices")
-    return loaded
+    cleaned = clean_mesh(loaded)
+    if len(cleaned.faces) == 0:
+        raise MeshError(f"mesh {path} has no face of positive area")
+    return cleaned
+
+
+def clean_mesh(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """The mesh with coincident vertices merged (texture seams kept), duplicate faces (the same
+    three vertices, any order) kept once and zero-area faces dropped, so that area-weighted
+    surface samples follow the true surface: a face repeated many times would otherwise draw
+    as many times its share of the samples. Vertex colours and texture coordinates are kept."""
+    out = mesh.copy()
+    out.merge_vertices()
+    out.update_faces(out.unique_faces() & out.nondegenerate_faces())
+    out.remove_unreferenced_vertices()
+    return out
 
 
 def normalize_to_canonical(mesh: trimesh.Trimesh, extent: float = 0.9) -> trimesh.Trimesh:

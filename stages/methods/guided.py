@@ -2,8 +2,12 @@
 
 Per step: x1_hat = x_t + (1 - t) v; J = ray_nll(decode(x1_hat)); the velocity becomes
 lambda_v * v - lambda_g(t) * grad_{x_t} J. The gradient goes through the velocity network
-and the decoder (paper) or, as a cheaper option, skips the network Jacobian (FlowChef).
-Non-finite energies or gradients fall back to the unguided velocity for that sample and
+and the decoder (paper) or skips the network Jacobian (FlowChef; then grad_{x_t} J is the
+gradient at x1_hat). Without the Jacobian, ``inner_steps`` K > 1 splits that correction into
+K gradient steps of lambda_g(t) / K on the clean estimate, each at the point the previous one
+reached (the same total step size, following the energy where it curves). After the last
+step, ``project`` can take plain gradient steps on the final latent (final projection).
+Non-finite energies or corrections fall back to the unguided velocity for that sample and
 are counted.
 """
 from __future__ import annotations
@@ -23,13 +27,28 @@ EnergyFn = Callable[[torch.Tensor], tuple[torch.Tensor, dict[str, torch.Tensor]]
 
 @dataclass
 class GuidanceSettings:
-    """Knobs of the guidance velocity (mirrors conf/guidance)."""
+    """Knobs of the guidance velocity (mirrors conf/guidance).
+
+    Fields:
+        lambda_g: base guidance weight; the step's weight is lambda_g * schedule(t).
+        lambda_v: weight of the model's own velocity.
+        schedule: t -> multiplier of lambda_g.
+        through_network: differentiate through the velocity network (else skip its Jacobian).
+        normalize_grad: rescale the gradient to the velocity's norm.
+        inner_steps: gradient steps per sampling step (Jacobian-free only; 1 = one step).
+    """
 
     lambda_g: float
     lambda_v: float
     schedule: Callable[[float], float]
     through_network: bool
     normalize_grad: bool
+    inner_steps: int = 1
+
+    def __post_init__(self) -> None:
+        """Refuse inner steps through the network (the network Jacobian is taken at x_t once)."""
+        if self.inner_steps < 1 or (self.inner_steps > 1 and self.through_network):
+            raise ValueError(f"inner_steps={self.inner_steps}: must be >= 1, and 1 with through_network")
 
 
 @dataclass
@@ -76,16 +95,47 @@ def guided_velocity(base: VelocityFn, energy_fn: EnergyFn, settings: GuidanceSet
                     v = base(x, t, step)["shape"]
             energy, terms = energy_fn(clean_estimate(xs, v, t))
             grad, = torch.autograd.grad(energy.sum(), xs)
+            if settings.inner_steps > 1 and weight > 0:
+                grad = _inner_descent(energy_fn, clean_estimate(xs, v, t).detach(), grad, weight, settings.inner_steps)
         v = v.detach()
         if settings.normalize_grad:
             grad = grad * (v.flatten(1).norm(dim=1) / grad.flatten(1).norm(dim=1).clamp_min(1e-12))[:, None, None]
-        bad = ~(torch.isfinite(energy.detach()) & torch.isfinite(grad).flatten(1).all(dim=1))
+        correction = weight * grad
+        bad = ~(torch.isfinite(energy.detach()) & torch.isfinite(correction).flatten(1).all(dim=1))
         grad = torch.where(bad[:, None, None], torch.zeros_like(grad), grad)
+        correction = torch.where(bad[:, None, None], torch.zeros_like(correction), correction)
         trace.nonfinite_fallbacks += int(bad.sum())
         trace.steps.append({"t": float(t), "weight": weight, "energy": energy.detach().tolist(),
                             "occupancy": terms["occupancy"].tolist(), "free": terms["free"].tolist(),
                             "grad_norm": grad.flatten(1).norm(dim=1).tolist(),
                             "velocity_norm": v.flatten(1).norm(dim=1).tolist(), "fallback": bad.tolist()})
-        return {**x, "shape": settings.lambda_v * v - weight * grad}
+        return {**x, "shape": settings.lambda_v * v - correction}
 
     return velocity
+
+
+def _inner_descent(energy_fn: EnergyFn, x1: torch.Tensor, first_grad: torch.Tensor, weight: float,
+                   steps: int) -> torch.Tensor:
+    """K gradient steps of weight / K from x1, the first along ``first_grad``; returns the
+    equivalent gradient (x1 - z_K) / weight, so the caller applies the same total weight."""
+    z = x1 - (weight / steps) * first_grad
+    for _ in range(steps - 1):
+        zs = z.detach().requires_grad_(True)
+        energy, _ = energy_fn(zs)
+        grad, = torch.autograd.grad(energy.sum(), zs)
+        z = z - (weight / steps) * grad
+    return (x1 - z) / weight
+
+
+def project(x: torch.Tensor, energy_fn: EnergyFn, steps: int, lr: float) -> torch.Tensor:
+    """``steps`` plain gradient steps of size ``lr`` on latents against the energy (final
+    projection onto the observations); a sample whose step is not finite keeps its latent."""
+    for _ in range(steps):
+        with torch.enable_grad():
+            xs = x.detach().requires_grad_(True)
+            energy, _ = energy_fn(xs)
+            grad, = torch.autograd.grad(energy.sum(), xs)
+        moved = x - lr * grad
+        ok = torch.isfinite(moved).flatten(1).all(dim=1)
+        x = torch.where(ok[:, None, None], moved, x).detach()
+    return x

@@ -13,10 +13,9 @@ from stages.guidance.likelihoods import Rays
 from stages.guidance.ray_likelihood import BatchedRayObservations
 from stages.inputs import ObjectInputs
 from stages.methods.base import initial_noise, integrate
-from stages.methods.guided import GuidanceSettings, GuidanceTrace, guided_velocity, ray_energy
+from stages.methods.guided import EnergyFn, GuidanceSettings, GuidanceTrace, guided_velocity, project, ray_energy
 from stages.methods.mv_sam3d import MVSAM3D
 from stages.methods.prior import Prior
-from stages.methods.sampler import VelocityFn
 from stages.observations import RaySet
 
 
@@ -33,7 +32,8 @@ def schedule_of(g: DictConfig):
 def guidance_settings(g: DictConfig) -> GuidanceSettings:
     """The guidance velocity's settings from the guidance config group."""
     return GuidanceSettings(lambda_g=g.lambda_g, lambda_v=g.lambda_v, schedule=schedule_of(g),
-                            through_network=g.through_network, normalize_grad=g.normalize_grad)
+                            through_network=g.through_network, normalize_grad=g.normalize_grad,
+                            inner_steps=g.inner_steps)
 
 
 def likelihood_rays(r: RaySet) -> Rays:
@@ -51,13 +51,11 @@ def observe(likelihood, objects: list[ObjectInputs], backbone: Backbone) -> Batc
     return BatchedRayObservations.from_list(obs).to(backbone.device)
 
 
-def guide(velocity: VelocityFn, backbone: Backbone, objects: list[ObjectInputs], g: DictConfig,
-          trace: GuidanceTrace) -> VelocityFn:
-    """``velocity`` corrected by the ray-likelihood guidance of these objects' observations."""
+def energy_of(backbone: Backbone, objects: list[ObjectInputs], g: DictConfig) -> EnergyFn:
+    """The configured energy of these objects' observations, as a function of shape latents."""
     likelihood = likelihood_of(g)
-    energy = ray_energy(backbone.decode_logits, observe(likelihood, objects, backbone), g.lambda_f, g.reduction,
-                        g.terms, likelihood.grid_logits)
-    return guided_velocity(velocity, energy, guidance_settings(g), trace)
+    return ray_energy(backbone.decode_logits, observe(likelihood, objects, backbone), g.lambda_f, g.reduction,
+                      g.terms, likelihood.grid_logits)
 
 
 class Guided:
@@ -71,10 +69,14 @@ class Guided:
 
     def sample(self, backbone: Backbone, objects: list[ObjectInputs], cfg: DictConfig,
                progress: bool = True) -> tuple[torch.Tensor, list[dict]]:
-        """Integrate the guided velocity from the objects' noise; one guidance trace per object."""
-        s, trace = cfg.sampler, GuidanceTrace()
-        velocity = guide(self.velocity(backbone, objects, cfg), backbone, objects, cfg.guidance, trace)
+        """Integrate the guided velocity from the objects' noise, then the final projection
+        steps (guidance.final_steps); one guidance trace per object."""
+        s, g, trace = cfg.sampler, cfg.guidance, GuidanceTrace()
+        energy = energy_of(backbone, objects, g)
+        velocity = guided_velocity(self.velocity(backbone, objects, cfg), energy, guidance_settings(g), trace)
         latents = integrate(velocity, initial_noise(backbone, objects), s.steps, s.rescale_t, progress, self.name)
+        if g.final_steps:
+            latents = project(latents.to(backbone.device), energy, g.final_steps, g.final_lr).cpu()
         return latents, [trace.per_sample(b) for b in range(len(objects))]
 
 

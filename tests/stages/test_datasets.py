@@ -8,7 +8,7 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from stages.datasets.loaders import gso30, load_dataset, mesh_folder, synthetic30
+from stages.datasets.loaders import MeshFolder, gso30, mesh_folder, synthetic30
 from stages.datasets.meshing import MeshError, occupancy_grid, voxel_centers
 from stages.datasets.synthetic import object_seed, synthetic_object
 from stages.observations import clean, from_views, load_user_observation
@@ -107,7 +107,7 @@ def test_bad_folders_and_meshes_fail_naming_the_culprit(tmp_path):
     with pytest.raises(MeshError, match="model.obj"):
         gso30(tmp_path)
     with pytest.raises(MeshError, match="dataset.root"):
-        load_dataset("mesh_folder", None, None, 0, 0, 0.9)
+        MeshFolder(root=None).load()
 
 
 def test_source_fingerprint_changes_with_the_file(tmp_path):

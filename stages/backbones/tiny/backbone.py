@@ -173,14 +173,17 @@ class TinySpec(BackboneSpec):
         return hashlib.sha256(self.path.read_bytes()).hexdigest()
 
     def check(self) -> None:
-        """The device exists and the weights file reads as safetensors of matching grid size."""
+        """The device exists and the weights file is a complete safetensors file of matching grid size."""
+        from safetensors.torch import load_file
+
         super().check()
+        if not self.path.is_file():
+            raise FileNotFoundError(f"backbone.weights: tiny backbone weights not found at {self.path}")
         try:
             cfg = weights_config(self.path)
-        except FileNotFoundError:
-            raise
+            load_file(str(self.path))
         except Exception as exc:
-            raise ValueError(f"backbone.weights: {self.path} is not a readable weights file ({exc})") from exc
+            raise ValueError(f"backbone.weights: {self.path} is not a complete tiny-backbone weights file ({exc})") from exc
         if cfg.grid != self.grid_resolution:
             raise ValueError(f"backbone.grid_resolution={self.grid_resolution} but the tiny weights at {self.path} "
                              f"decode to {cfg.grid}^3")

@@ -1,0 +1,233 @@
+"""Hostile input and faults: each case fails before any work with a message naming the key or
+file, or is handled correctly, and leaves nothing half-written."""
+from __future__ import annotations
+
+import json
+import os
+import resource
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from pipeline.experiment import Experiment
+from pipeline.validate import ConfigError
+from stages.methods.prior import Prior
+from tests.conftest import compose_config
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _cfg(tmp_path: Path, *overrides: str):
+    return compose_config(["debug=default", f"paths.outputs={tmp_path}", "tracking.enabled=false", *overrides])
+
+
+@dataclass
+class NaNMethod(Prior):
+    """A broken method for the tests: its samples are NaN."""
+
+    name: str = "nan_method"
+
+    def sample(self, backbone, objects, cfg, progress=True):
+        latents, traces = super().sample(backbone, objects, cfg, progress)
+        return torch.full_like(latents, float("nan")), traces
+
+
+@pytest.mark.parametrize("override,key", [("guidance.lambda_g=inf", "guidance.lambda_g"),
+                                          ("guidance.lambda_f=nan", "guidance.lambda_f"),
+                                          ("render.depth_noise=-inf", "render.depth_noise"),
+                                          ("seed=-1", "seed"), ("threads=0", "threads"),
+                                          ("dataset.num_objects=0", "dataset.num_objects"),
+                                          ("dataset=mesh_folder", "dataset.root")])
+def test_bad_knobs_fail_before_any_work_naming_the_key(tmp_path, override, key):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        Experiment(_cfg(tmp_path, override))
+    assert not (tmp_path / "cache").exists()
+
+
+def test_a_non_finite_sample_is_an_error_and_never_cached(tmp_path):
+    cfg = _cfg(tmp_path, "summary.prior_baseline=false", "sampler.steps=2")
+    cfg.method = {"_target_": "tests.test_hostile_input.NaNMethod", "name": "nan_method"}
+    with pytest.raises(ValueError, match="non-finite latents"):
+        Experiment(cfg, progress=False).run()
+    assert not list((tmp_path / "cache").glob("sample/*/*/manifest.json"))
+    assert not list((tmp_path / "cache").glob("sample/*/.tmp-*"))
+
+
+def test_an_overflowing_guidance_step_falls_back_to_the_unguided_velocity():
+    from stages.methods.guided import GuidanceSettings, GuidanceTrace, guided_velocity
+
+    def energy(x1):
+        e = 1e300 * (x1 ** 2).flatten(1).sum(dim=1)
+        return e, {"occupancy": e.detach(), "free": torch.zeros_like(e)}
+
+    trace = GuidanceTrace()
+    settings = GuidanceSettings(lambda_g=1e300, lambda_v=1.0, schedule=lambda t: 1.0, through_network=False,
+                                normalize_grad=False)
+    velocity = guided_velocity(lambda x, t, step: {"shape": torch.ones_like(x["shape"])}, energy, settings, trace)
+    out = velocity({"shape": torch.ones(2, 4, 3)}, torch.tensor([0.5]), 0)["shape"]
+    assert torch.equal(out, torch.ones(2, 4, 3)) and trace.nonfinite_fallbacks == 2
+
+
+def _box_folder(root: Path, name: str) -> Path:
+    folder = root / name
+    folder.mkdir(parents=True)
+    trimesh.creation.box().export(folder / "model.obj")
+    return folder
+
+
+def test_more_objects_than_a_mesh_folder_holds_is_refused(tmp_path):
+    _box_folder(tmp_path / "meshes", "box")
+    with pytest.raises(ValueError, match=r"dataset\.num_objects=5: dataset mesh_folder has 1 objects"):
+        Experiment(_cfg(tmp_path, "dataset=mesh_folder", f"dataset.root={tmp_path / 'meshes'}", "dataset.num_objects=5"))
+
+
+def test_any_folder_name_is_an_object_id_with_a_safe_cache_folder(tmp_path):
+    _box_folder(tmp_path / "meshes", "my chair ü")
+    experiment = Experiment(_cfg(tmp_path, "dataset=mesh_folder", f"dataset.root={tmp_path / 'meshes'}",
+                                 "dataset.num_objects=1"), progress=False)
+    (spec,) = experiment.objects
+    assert spec.object_id == "my chair ü"
+    assert spec.entry.isascii() and " " not in spec.entry
+    runs = experiment.executor.resolve()
+    assert runs["render_observations"].entries[0].name == spec.entry
+
+
+def test_duplicate_and_degenerate_faces_do_not_skew_the_surface_samples(tmp_path):
+    from stages.datasets.loaders import mesh_folder
+    from stages.metrics.alignment import sample_surface
+
+    box = trimesh.creation.box()
+    faces = np.concatenate([box.faces, np.repeat(box.faces[:1], 2000, axis=0), [[0, 0, 1], [2, 2, 2]]])
+    folder = tmp_path / "dirty"
+    folder.mkdir()
+    trimesh.Trimesh(box.vertices, faces, process=False).export(folder / "model.obj")
+    mesh = mesh_folder(tmp_path)[0].load()
+    assert len(mesh.faces) == 12
+    points = sample_surface(mesh, 30000, seed=0)
+    first = mesh.triangles[0]
+    normal = np.cross(first[1] - first[0], first[2] - first[0])
+    on_face_plane = np.abs((points - first[0]) @ normal) < 1e-9
+    assert on_face_plane.mean() < 0.25   # one face of a cube side: 1/12 of the area, 1/6 with its twin
+
+
+def test_observation_points_and_origins_of_different_lengths_name_both(tmp_path):
+    from stages.observations import load_user_observation
+
+    path = tmp_path / "obj.npz"
+    np.savez(path, points=np.zeros((10, 3)), origins=np.ones((7, 3)))
+    with pytest.raises(ValueError, match=r"obj\.npz.*origins \(7, 3\) and points \(10, 3\)"):
+        load_user_observation(path)
+
+
+def _depth_file(tmp_path: Path, name: str, invalid_fraction: float) -> Path:
+    depth = np.full((32, 32), 1.5)
+    bad = np.random.default_rng(0).random(depth.shape) < invalid_fraction
+    depth[bad] = np.where(np.arange(bad.sum()) % 2, -1.0, np.inf)
+    np.save(tmp_path / f"{name}.npy", depth)
+    pose = np.eye(4)
+    pose[:3, 3] = [0, 0, -1.5]
+    view = {"depth": f"{name}.npy", "K": [[30, 0, 16], [0, 30, 16], [0, 0, 1]], "cam_to_world": pose.tolist()}
+    path = tmp_path / f"{name}.json"
+    path.write_text(json.dumps({"views": [view]}))
+    return path, int(bad.sum())
+
+
+def test_invalid_depth_pixels_are_counted_and_a_mostly_invalid_view_is_refused(tmp_path):
+    from pipeline.summary import observation_line, observation_totals
+    from stages.observations import load_user_observation
+
+    path, bad = _depth_file(tmp_path, "some_bad", 0.3)
+    rays = load_user_observation(path)
+    assert bad > 0 and rays.dropped_invalid_depth == bad and len(rays) == 32 * 32 - bad
+    counts = {"obj": {"file": path.name, **rays.counts()}}
+    assert observation_totals(counts)["observations.dropped_invalid_depth"] == bad
+    assert f"{bad} negative or non-finite depth pixels" in observation_line(counts)
+    worse, _ = _depth_file(tmp_path, "mostly_bad", 0.6)
+    with pytest.raises(ValueError, match=r"mostly_bad\.json.*negative or non-finite"):
+        load_user_observation(worse)
+
+
+def test_a_truncated_weights_file_is_refused_before_any_work(tmp_path):
+    from stages.backbones.tiny.backbone import DEFAULT_WEIGHTS
+
+    truncated = tmp_path / "cut.safetensors"
+    truncated.write_bytes(DEFAULT_WEIGHTS.read_bytes()[:100_000])
+    with pytest.raises(ValueError, match=r"backbone\.weights: .*cut\.safetensors"):
+        Experiment(_cfg(tmp_path, f"backbone.weights={truncated}"))
+    assert not (tmp_path / "cache").exists()
+
+
+def _race(db: Path, start: float) -> subprocess.Popen:
+    code = (f"import time, sys; sys.path.insert(0, {str(REPO)!r})\n"
+            f"while time.time() < {start}: time.sleep(0.001)\n"
+            "from pipeline.tracking import get_or_create_experiment\n"
+            f"get_or_create_experiment('e', 'sqlite:///{db}')\n")
+    return subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+
+def test_processes_creating_one_store_at_once_all_succeed(tmp_path):
+    """Without the store lock, 7 of 9 such processes failed in three trials (tables created twice)."""
+    start = time.time() + 4
+    procs = [_race(tmp_path / "mlflow.db", start) for _ in range(3)]
+    errors = [p.communicate(timeout=120)[1].decode()[-500:] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0, 0], errors
+
+
+def _half_built_store(db: Path) -> None:
+    """Create a store while writes beyond 200 kB fail (a full disk)."""
+    code = ("import resource, signal\n"
+            "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"
+            "resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, 200_000))\n"
+            "from mlflow import MlflowClient\n"
+            f"MlflowClient(tracking_uri='sqlite:///{db}').search_experiments(max_results=1)\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode != 0 and "full" in done.stderr.lower(), done.stderr[-500:]
+
+
+def test_a_store_left_half_built_by_a_full_disk_is_moved_aside_and_recreated(tmp_path):
+    from pipeline.tracking import get_or_create_experiment
+
+    db = tmp_path / "mlflow.db"
+    _half_built_store(db)
+    assert db.exists()
+    check = [sys.executable, "-c", f"from mlflow import MlflowClient; MlflowClient(tracking_uri='sqlite:///{db}')"]
+    assert subprocess.run(check, capture_output=True, timeout=120).returncode != 0
+    assert get_or_create_experiment("after", f"sqlite:///{db}")
+    assert len(list(tmp_path.glob("mlflow.db.broken-*"))) == 1
+
+
+def _pipeline(args: list[str], tmp: Path, **popen) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"} | {"PYOPENGL_PLATFORM": "egl"}
+    return subprocess.run([sys.executable, "-m", "pipeline", f"paths.outputs={tmp}", "debug=default", *args], cwd=REPO,
+                          env=env, capture_output=True, text=True, timeout=600, **popen)
+
+
+def _closed_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_a_tracking_server_that_does_not_answer_fails_at_once_naming_the_uri(tmp_path):
+    uri = f"http://127.0.0.1:{_closed_port()}"
+    done = _pipeline([f"tracking.uri={uri}"], tmp_path)
+    assert done.returncode != 0 and f"tracking.uri={uri}" in done.stderr
+    assert not (tmp_path / "cache" / "render_observations").exists()
+
+
+def test_a_small_address_space_limit_gives_a_message_not_an_abort(tmp_path):
+    def limit() -> None:
+        resource.setrlimit(resource.RLIMIT_AS, (3 * 2**30, resource.RLIM_INFINITY))
+
+    done = _pipeline([], tmp_path, preexec_fn=limit)
+    assert done.returncode == 2 and "ulimit -v" in done.stderr and done.returncode != -signal.SIGABRT
