@@ -11,9 +11,12 @@ CONF_DIR = REPO_ROOT / "conf"
 
 
 def register_resolvers() -> None:
-    """``${repo_root:}`` resolves to the absolute repository root (outputs live under it)."""
+    """``${repo_root:}`` resolves to the absolute repository root (outputs live under it);
+    ``${mul:a,b}`` to the product a * b (a table's weights on another scale)."""
     if not OmegaConf.has_resolver("repo_root"):
         OmegaConf.register_new_resolver("repo_root", lambda: str(REPO_ROOT))
+    if not OmegaConf.has_resolver("mul"):
+        OmegaConf.register_new_resolver("mul", lambda a, b: float(a) * float(b))
 
 
 register_resolvers()

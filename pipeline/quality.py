@@ -1,8 +1,9 @@
 """`python -m pipeline.quality`: what the shipped backbone and the configured guidance can do,
 measured against reference rows that bound them.
 
-Prints and writes outputs/quality/quality.{json,md} (and prior_sheet.png), for the configured
-dataset, observability level and method (any override applies):
+Prints and writes outputs/quality/quality.{json,md} and a copy named after the dataset and
+level, quality_<dataset>_<level>.{json,md} (and prior_sheet.png), for the configured dataset,
+observability level and method (any override applies):
 
 - ceiling: the ground truth's occupancy encoded and decoded by the backbone's VAE (what its
   decoder can represent at best); ``vae_iou`` is its IoU;
@@ -166,10 +167,10 @@ def main(cfg: DictConfig) -> None:
     outcome = experiment.run()
     result = summarise(cfg, outcome, reference_rows(experiment), shuffled_cd(experiment))
     out = Path(cfg.paths.outputs) / "quality"
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(out / "quality.json", result)
     md = to_markdown(result)
-    atomic_write_text(out / "quality.md", md)
+    for stem in ("quality", f"quality_{cfg.dataset.name}_{cfg.observability.name}"):
+        atomic_write_json(out / f"{stem}.json", result)
+        atomic_write_text(out / f"{stem}.md", md)
     run = experiment.executor.runs[experiment.graph.results[BASELINE_PREFIX]]
     labels = [f"{o.object_id}   CD {row['cd']:.2f}" for o, row in zip(experiment.objects, outcome.prior_rows)]
     labelled_grid([e / "novel_views.png" for e in run.entries], labels, out / "prior_sheet")

@@ -5,6 +5,7 @@ from pathlib import Path
 
 import pytest
 from hydra.errors import ConfigCompositionException
+from omegaconf import OmegaConf
 
 from pipeline.config import CONF_DIR
 from pipeline.validate import ConfigError, validate
@@ -18,9 +19,18 @@ def _options(group: str) -> list[str]:
     return sorted(p.stem for p in (CONF_DIR / group).glob("*.yaml"))
 
 
+REQUIRED = {"dataset.root": "dataset.root=/data", "observations.root": "observations.root=/data"}
+
+
 @pytest.mark.parametrize("group,option", [(g, o) for g in GROUPS for o in _options(g)])
 def test_every_group_option_composes(group, option):
+    """Every option composes and validates (given the keys it requires, which validation names otherwise)."""
     cfg = compose_config([f"{group}={option}"])
+    required = sorted(OmegaConf.missing_keys(cfg))
+    if required:
+        with pytest.raises(ConfigError, match=required[0].replace(".", r"\.")):
+            validate(cfg)
+        cfg = compose_config([f"{group}={option}", *(REQUIRED[k] for k in required)])
     validate(cfg)
     assert cfg.seed == 0
 
@@ -46,10 +56,13 @@ def test_table2_rows_are_cumulative():
         (4.0, 2.0, 200, "constant"), (4.0, 2.0, 200, "cooldown")]
 
 
-def test_default_is_the_papers_final_recipe():
+def test_default_is_the_validated_recipe():
+    """The defaults chosen on validation objects (docs/guidance.md), on the paper's 200 steps and cooldown."""
     cfg = compose_config()
     assert (cfg.method.name, cfg.dataset.name, cfg.observability.name, cfg.backbone.name) == ("ours", "synthetic30", "high", "tiny")
-    assert (cfg.guidance.lambda_g, cfg.guidance.lambda_f, cfg.sampler.steps, cfg.guidance.schedule) == (64.0, 2.0, 200, "cooldown")
+    assert (cfg.guidance.lambda_g, cfg.guidance.lambda_f, cfg.sampler.steps, cfg.guidance.schedule) == (2048.0, 1.0, 200, "cooldown")
+    assert (cfg.guidance.likelihood, cfg.guidance.through_network, cfg.guidance.final_steps) == ("subvoxel", False, 20)
+    assert cfg.sampler.cfg_strength == 2.0
 
 
 def test_unknown_key_fails_naming_it():

@@ -1,6 +1,6 @@
 # Ray-consistent guidance: v' = lambda_v v - lambda_g * schedule(t) * grad_{x_t} J(decode(x_t + (1 - t) v)).
-lambda_g: 64.0             # measured on validation objects with the embedded backbone (docs/guidance.md)
-lambda_f: 2.0              # weight of the free-space term
+lambda_g: 2048.0           # chosen on validation objects (dataset.base_seed=1), docs/guidance.md
+lambda_f: 1.0              # weight of the free-space term
 lambda_v: 1.0
 schedule: cooldown         # one of `schedules` below
 cooldown_start: 0.7        # fraction of time after which the weight decays (cooldown)
@@ -9,14 +9,14 @@ cooldown_end: 0.0
 posterior_max: 10.0        # clip of (1 - t) / t for the posterior schedule
 reduction: per_ray         # sum | mean | per_ray (docs/guidance.md: which one the lambdas refer to)
 terms: both                # both | occupancy | free
-through_network: true      # gradient through the velocity network (paper) or skip its Jacobian
+through_network: false     # gradient through the velocity network (the paper's option) or skip its Jacobian
 inner_steps: 1             # gradient steps per sampling step sharing lambda_g(t) (Jacobian-free only)
-final_steps: 0             # plain gradient steps on the final latent against the energy (final projection)
+final_steps: 20            # plain gradient steps on the final latent against the energy (final projection)
 final_lr: 100.0            # their step size
 normalize_grad: false      # rescale the gradient to the velocity's norm
-background_rays: false     # rays that see no surface as free-space evidence
+background_rays: true      # sub-voxel likelihood: rays that saw no surface add free space
 free_margin: 1.0           # voxel likelihood: voxels before the surface point not claimed free (0 = the paper's)
-likelihood: voxel          # one of `likelihoods` below
+likelihood: subvoxel       # one of `likelihoods` below: subvoxel (default) | voxel (the paper's)
 # The weight schedules lambda_g(t) by name (each class documents its fields).
 schedules:
   constant: {_target_: stages.guidance.schedules.Constant}
@@ -27,7 +27,6 @@ schedules:
   cosine_decay: {_target_: stages.guidance.schedules.CosineDecay}
 # The observation likelihoods by name (stages/guidance/likelihoods.py documents their fields).
 likelihoods:
-  voxel: {_target_: stages.guidance.likelihoods.VoxelLikelihood, free_margin: '${...free_margin}',
-          background: '${...background_rays}'}
+  voxel: {_target_: stages.guidance.likelihoods.VoxelLikelihood, free_margin: '${...free_margin}', background: false}
   subvoxel: {_target_: stages.guidance.likelihoods.SubvoxelLikelihood, upsample: 2, surface_depth: 0.25,
-             free_band: 1.0, background: '${...background_rays}'}
+             free_band: 1.25, background: '${...background_rays}'}

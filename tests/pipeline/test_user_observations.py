@@ -12,7 +12,9 @@ from tests.conftest import compose_config, observed_inputs
 
 
 def _cfg(tmp_path, files: bool, *extra: str):
-    overrides = ["debug=default", f"paths.outputs={tmp_path}", "tracking.enabled=false", "sampler.steps=3"]
+    """Debug config; no background rays (a user's file holds only the rays that hit something)."""
+    overrides = ["debug=default", f"paths.outputs={tmp_path}", "tracking.enabled=false", "sampler.steps=3",
+                 "guidance.background_rays=false"]
     if files:
         overrides += ["observations=files", f"observations.root={tmp_path / 'obs'}"]
     return compose_config(overrides + list(extra))

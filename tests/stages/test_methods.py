@@ -39,13 +39,14 @@ def test_guidance_lowers_energy_and_chamfer_relative_to_the_prior(tmp_path):
     experiment, inputs = observed_inputs(cfg)
     bb = experiment.context.backbone
     entries = experiment.executor.runs[RENDER].entries
-    obs = observe(likelihood_of(cfg.guidance), inputs, bb)
+    likelihood = likelihood_of(cfg.guidance)
+    obs = observe(likelihood, inputs, bb)
     results = {}
     for name, method in (("prior", instantiate(method_config("prior"))), ("ours", instantiate(cfg.method))):
         latents, _ = method.sample(bb, inputs, cfg, progress=False)
         with torch.no_grad():
             logits = bb.decode_logits(latents)
-        energy = ray_nll(logits, obs, cfg.guidance.lambda_f, "per_ray")
+        energy = ray_nll(likelihood.grid_logits(logits), obs, cfg.guidance.lambda_f, "per_ray")
         cds = [evaluate_geometry(logits_to_mesh(lg.numpy()), load_mesh(e / "gt.glb"), num_points=3000, icp={"rotation_starts": 1}).metrics["cd"]
                for lg, e in zip(logits, entries)]
         results[name] = (energy, np.mean(cds))
