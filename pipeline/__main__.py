@@ -14,6 +14,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from pipeline import config as _config  # noqa: F401  (registers ${repo_root:})
 from pipeline.summary import aggregate, format_summary, observation_line, observation_totals
+from pipeline.sweeps import job_name, job_values, param_key
 
 KNOBS = ("method.name", "backbone.name", "dataset.name", "observability.name", "guidance.lambda_g",
          "guidance.likelihood", "guidance.through_network", "score.num_points", "render.novel_views", "render.novel_min_angle",
@@ -21,18 +22,14 @@ KNOBS = ("method.name", "backbone.name", "dataset.name", "observability.name", "
          "sampler.cfg_strength", "guidance.cooldown_start", "dataset.num_objects")
 
 
-def knob_params(cfg: DictConfig) -> dict:
-    """The chosen knobs logged as MLflow params (never the whole flattened config)."""
+def knob_params(cfg: DictConfig, swept: dict[str, str]) -> dict:
+    """The chosen knobs logged as MLflow params (never the whole flattened config), and the
+    job's values of its sweep's swept keys (see pipeline.sweeps.param_key)."""
     params = {k: OmegaConf.select(cfg, k) for k in KNOBS}
     if OmegaConf.select(cfg, "ablation_row") is not None:
         params["ablation_row"] = cfg.ablation_row
+    params.update({param_key(k): v for k, v in swept.items()})
     return params
-
-
-def _job_name() -> str:
-    """The run name: the job's own overrides (what distinguishes it within a sweep)."""
-    overrides = [o for o in HydraConfig.get().overrides.task if not o.startswith(("tracking.", "hydra"))]
-    return ",".join(overrides) or "default"
 
 
 _INTERRUPTS: list[int] = []
@@ -63,7 +60,7 @@ def run_job(cfg: DictConfig) -> dict:
     from pipeline.callbacks import job_parent_run
     from pipeline.experiment import Experiment
     from pipeline.run_logging import log_experiment
-    from pipeline.tracking import JobRun, check_tracking_uri, resolve_tracking_uri
+    from pipeline.tracking import JobRun, check_tracking_uri, resolve_tracking_uri, ui_hint
 
     experiment = Experiment(cfg)
     parent = job_parent_run()
@@ -73,11 +70,14 @@ def run_job(cfg: DictConfig) -> dict:
     signal.signal(signal.SIGTERM, _interrupt)
     signal.signal(signal.SIGINT, _interrupt)
     torch.set_num_threads(cfg.threads)
-    name = _job_name()
+    task = list(HydraConfig.get().overrides.task)
+    swept = (parent or {}).get("swept")
+    name = job_name(task, swept)
     experiment_name = (parent or {}).get("experiment") or cfg.tracking.experiment
     run = None
     if cfg.tracking.enabled:
-        run = JobRun(uri, experiment_name, name, params=knob_params(cfg), tags={"obsguide.kind": "job"},
+        run = JobRun(uri, experiment_name, name, params=knob_params(cfg, job_values(task, swept or [])),
+                     tags={"obsguide.kind": "job"},
                      parent_run_id=parent["run_id"] if parent else None).start()
     figures: list[str] = []
     try:
@@ -102,6 +102,7 @@ def run_job(cfg: DictConfig) -> dict:
         print(observation_line(experiment.observation_counts))
     if run is not None:
         print(f"MLflow run {run.run_id} in experiment '{experiment_name}' at {uri}")
+        print(f"compare runs: {ui_hint(uri, run.experiment_id)}")
         if figures:
             print("figures logged: " + ", ".join(figures))
     return metrics

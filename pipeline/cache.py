@@ -29,14 +29,16 @@ import socket
 import threading
 import time
 import warnings
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 from omegaconf import DictConfig
 
 from pipeline.stage import Stage, read_params
+from stages.atomic import (atomic_save_npz, atomic_write_bytes, atomic_write_json, atomic_write_text,  # noqa: F401
+                           fsync_dir)
 
 MANIFEST = "manifest.json"
 SHORT_KEY_LEN = 16
@@ -60,58 +62,6 @@ def pid_alive(pid: int) -> bool:
 
 class CacheCorruptionWarning(UserWarning):
     """Issued when a cache entry fails verification and is removed so that it is rebuilt."""
-
-
-# Atomic writes ---------------------------------------------------------------------------------
-
-
-def _fsync_dir(path: Path) -> None:
-    """Make a rename inside `path` durable."""
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], object]) -> Path:
-    """Write through `write` into a temp file beside `path`, fsync it, then os.replace it into place."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.part")
-    try:
-        with open(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666), "wb") as handle:
-            write(handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
-    return path
-
-
-def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
-    """Write `data` to `path` so that readers see either the old file or the whole new one."""
-    return _atomic_write(path, lambda handle: handle.write(data))
-
-
-def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
-    """Write UTF-8 `text` to `path` atomically (see atomic_write_bytes)."""
-    return atomic_write_bytes(path, text.encode("utf-8"))
-
-
-def atomic_write_json(path: str | os.PathLike[str], obj: Any) -> Path:
-    """Write `obj` as indented, key-sorted JSON to `path` atomically."""
-    return atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
-
-
-def atomic_save_npz(path: str | os.PathLike[str], **arrays: Any) -> Path:
-    """Save arrays as an uncompressed .npz at exactly `path` (no suffix is added), atomically."""
-    import numpy as np
-
-    return _atomic_write(path, lambda handle: np.savez(handle, **arrays))
 
 
 # Keys ------------------------------------------------------------------------------------------
@@ -383,7 +333,7 @@ class Cache:
                     return
                 self._discard(entry, problem)
             os.rename(tmp, entry)
-        _fsync_dir(entry.parent)
+        fsync_dir(entry.parent)
 
     def _problem(self, stage: Stage, key: str, object_id: str, entry: Path) -> str | None:
         """Why an existing entry is not complete, or None when it verifies."""

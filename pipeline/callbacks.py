@@ -19,15 +19,17 @@ import csv
 import io
 import logging
 import os
-import time
 from pathlib import Path
 from typing import Any
 
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
+from pipeline.sweeps import (comparison_plot, comparison_rows, rows_csv, rows_markdown, swept_keys, sweep_description,
+                             sweep_name)
 from pipeline.tracking import (
     PARENT_RUN_ENV,
+    TAG_DESCRIPTION,
     JobRun,
     find_child_runs,
     mark_stale_runs,
@@ -67,6 +69,25 @@ def _summary_csv(runs: list[Any]) -> str:
     return out.getvalue()
 
 
+def _log_comparison(parent: JobRun, children: list[Any]) -> None:
+    """The parent's comparison of its children: comparison.{csv,md}, an MLflow table and
+    comparison_cd.png (CD against each swept key)."""
+    import tempfile
+
+    keys = getattr(parent, "swept", [])
+    rows = comparison_rows(children, keys)
+    if not rows:
+        return
+    parent.log_text(rows_csv(rows), "comparison/comparison.csv")
+    parent.log_text(rows_markdown(rows, f"{parent.run_name}: one row per run"), "comparison/comparison.md")
+    columns = list(dict.fromkeys(c for r in rows for c in r))
+    parent.log_table({c: [r.get(c) for r in rows] for c in columns}, "comparison/comparison_table.json")
+    with tempfile.TemporaryDirectory() as tmp:
+        plot = comparison_plot(rows, keys, Path(tmp) / "comparison_cd.png")
+        if plot:
+            parent.log_artifact(str(plot), "comparison")
+
+
 class MlflowSweepCallback(Callback):
     """Parent MLflow run for a Hydra multirun: started before the jobs, summarised after them.
 
@@ -99,20 +120,21 @@ class MlflowSweepCallback(Callback):
         uri = resolve_tracking_uri(OmegaConf.select(config, "tracking.uri", default=None),
                                    OmegaConf.select(config, "paths.outputs", default="outputs"))
         experiment = OmegaConf.select(config, "tracking.experiment", default=None) or self.experiment
-        job_name = OmegaConf.select(config, "hydra.job.name", default=None) or "sweep"
-        default_name = f"{job_name}-{time.strftime('%Y%m%d-%H%M%S')}"
-        name = OmegaConf.select(config, "tracking.sweep_name", default=None) or default_name
+        name, swept = sweep_name(config), swept_keys(config)
         sweep_dir = Path(str(config.hydra.sweep.dir))
         sweeper_params = OmegaConf.select(config, "hydra.sweeper.params", default=None)
         tags = {
             "obsguide.kind": "sweep",
             "obsguide.overrides": " ".join(OmegaConf.select(config, "hydra.overrides.task", default=[]) or []),
             "obsguide.sweep_dir": str(sweep_dir.absolute()),
+            "obsguide.swept": ",".join(swept),
+            TAG_DESCRIPTION: sweep_description(config),
         }
         if sweeper_params:
             tags["obsguide.sweeper_params"] = str(OmegaConf.to_container(sweeper_params, resolve=True))
         parent = JobRun(uri, experiment, name, tags=tags).start()
-        write_parent_run(sweep_dir, parent.run_id, experiment, uri)
+        parent.swept = swept
+        write_parent_run(sweep_dir, parent.run_id, experiment, uri, swept)
         os.environ[PARENT_RUN_ENV] = parent.run_id
         _log.info("MLflow parent run %s (%s) in experiment %r at %s", parent.run_id, name, experiment, uri)
         return parent
@@ -129,6 +151,7 @@ class MlflowSweepCallback(Callback):
             children = find_child_runs(parent.uri, parent.run_id)
             statuses = [run.info.status for run in children]
             parent.log_text(_summary_csv(children), "summary.csv")
+            _log_comparison(parent, children)
             parent.log_metrics(
                 {
                     "children_finished": statuses.count("FINISHED"),

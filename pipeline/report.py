@@ -119,7 +119,8 @@ def table1(frame, perceptual: str, spec: DictConfig) -> dict:
 
 def sweep_table(frame, perceptual: str, spec: DictConfig | None = None) -> dict:
     """Any sweep: one row per distinct combination of the swept knobs (latest run each)."""
-    param_cols = [c for c in frame.columns if c.startswith("params.") and frame[c].nunique(dropna=True) > 1]
+    param_cols = [c for c in frame.columns if c.startswith("params.") and not c.startswith("params.sweep.")
+                  and frame[c].nunique(dropna=True) > 1]
     rows, seen = [], set()
     for _, run in frame.iterrows():
         ident = tuple(str(run[c]) for c in param_cols)

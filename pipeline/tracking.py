@@ -42,6 +42,10 @@ TAG_PID = "obsguide.pid"
 TAG_HOST = "obsguide.host"
 TAG_NONFINITE = "obsguide.nonfinite_metrics"
 TAG_ERROR = "obsguide.error"
+TAG_DESCRIPTION = "mlflow.note.content"
+TAG_EXPERIMENT_KIND = "mlflow.experimentKind"
+EXPERIMENT_KIND = "custom_model_development"
+"""MLflow 3's UI opens an experiment of this kind on its runs table (not on the GenAI overview)."""
 _SQLITE_PREFIX = "sqlite:///"
 _RETRY_BUDGET_S = 10.0
 _BATCH = 100
@@ -100,6 +104,15 @@ def check_tracking_uri(uri: str, timeout_s: float = 3.0) -> None:
         raise RuntimeError(f"tracking.uri={uri}: no MLflow server answers at {uri}/health ({exc}); start one "
                            f"(mlflow server --host 127.0.0.1 --port ...), fix the URI, or leave tracking.uri unset "
                            f"for the SQLite store in paths.outputs") from exc
+
+
+def ui_hint(uri: str, experiment_id: str, port: int = 5000) -> str:
+    """How to open an experiment's runs table in the MLflow UI (``workflowType=machine_learning``:
+    MLflow 3's UI otherwise opens on its GenAI pages)."""
+    page = f"#/experiments/{experiment_id}/runs?workflowType=machine_learning"
+    if uri.startswith(("http://", "https://")):
+        return f"{uri.rstrip('/')}/{page}"
+    return f"mlflow ui --backend-store-uri {uri} --host 127.0.0.1 --port {port}, then http://127.0.0.1:{port}/{page}"
 
 
 def _is_lock_error(exc: BaseException) -> bool:
@@ -211,20 +224,27 @@ def _artifact_location(uri: str, experiment: str) -> str | None:
 
 
 def get_or_create_experiment(name: str, uri: str) -> str:
-    """The id of experiment `name`, creating it (or restoring it if deleted); safe against races."""
+    """The id of experiment `name`, creating it (or restoring it if deleted); safe against races.
+
+    The experiment is tagged as model development (TAG_EXPERIMENT_KIND), so the MLflow UI opens it
+    on its runs table.
+    """
     from mlflow.exceptions import MlflowException
 
     client = _client(uri)
     experiment = call_with_retry(client.get_experiment_by_name, name)
     if experiment is None:
         try:
-            return call_with_retry(client.create_experiment, name, artifact_location=_artifact_location(uri, name))
+            return call_with_retry(client.create_experiment, name, artifact_location=_artifact_location(uri, name),
+                                   tags={TAG_EXPERIMENT_KIND: EXPERIMENT_KIND})
         except MlflowException as exc:
             if exc.error_code != "RESOURCE_ALREADY_EXISTS":
                 raise
             experiment = call_with_retry(client.get_experiment_by_name, name)
     if experiment.lifecycle_stage == "deleted":
         call_with_retry(client.restore_experiment, experiment.experiment_id)
+    if experiment.tags.get(TAG_EXPERIMENT_KIND) != EXPERIMENT_KIND:
+        call_with_retry(client.set_experiment_tag, experiment.experiment_id, TAG_EXPERIMENT_KIND, EXPERIMENT_KIND)
     return experiment.experiment_id
 
 
@@ -403,6 +423,10 @@ class JobRun:
         """Store `text` as the artifact `artifact_file` (a relative path, e.g. 'tables/objects.csv')."""
         _client(self.uri).log_text(self.run_id, text, artifact_file)
 
+    def log_table(self, data: dict[str, list], artifact_file: str) -> None:
+        """Store columns as an MLflow table artifact (shown as a table in the run's artifacts)."""
+        _client(self.uri).log_table(self.run_id, data, artifact_file)
+
     def log_dict(self, obj: dict[str, Any], artifact_file: str) -> None:
         """Store `obj` as a JSON (or YAML, by extension) artifact."""
         _client(self.uri).log_dict(self.run_id, obj, artifact_file)
@@ -475,14 +499,15 @@ def find_child_runs(uri: str, parent_run_id: str) -> list[Run]:
     return _search_all(client, [parent.info.experiment_id], f"tags.`{TAG_PARENT}` = '{parent_run_id}'")
 
 
-def write_parent_run(sweep_dir: str | os.PathLike[str], run_id: str, experiment: str, uri: str) -> Path:
-    """Record the sweep's parent run in `<sweep_dir>/PARENT_RUN_FILE` (atomically)."""
-    record = {"run_id": run_id, "experiment": experiment, "uri": uri}
+def write_parent_run(sweep_dir: str | os.PathLike[str], run_id: str, experiment: str, uri: str,
+                     swept: list[str] | None = None) -> Path:
+    """Record the sweep's parent run and its swept keys in `<sweep_dir>/PARENT_RUN_FILE` (atomically)."""
+    record = {"run_id": run_id, "experiment": experiment, "uri": uri, "swept": list(swept or [])}
     return atomic_write_json(Path(sweep_dir) / PARENT_RUN_FILE, record)
 
 
 def read_parent_run(sweep_dir: str | os.PathLike[str] | None) -> dict[str, str | None] | None:
-    """The parent run of the sweep a job belongs to: {"run_id", "experiment", "uri"}, or None.
+    """The parent run of the sweep a job belongs to: {"run_id", "experiment", "uri", "swept"}, or None.
 
     Reads PARENT_RUN_FILE in the sweep dir; without it, falls back to $OBSGUIDE_PARENT_RUN_ID with
     experiment and uri None (the job then uses its own config's). Call it only in a multirun job:
@@ -492,6 +517,6 @@ def read_parent_run(sweep_dir: str | os.PathLike[str] | None) -> dict[str, str |
         path = Path(sweep_dir) / PARENT_RUN_FILE
         if path.is_file():
             record = json.loads(path.read_text(encoding="utf-8"))
-            return {key: record.get(key) for key in ("run_id", "experiment", "uri")}
+            return {key: record.get(key) for key in ("run_id", "experiment", "uri", "swept")}
     run_id = os.environ.get(PARENT_RUN_ENV)
-    return {"run_id": run_id, "experiment": None, "uri": None} if run_id else None
+    return {"run_id": run_id, "experiment": None, "uri": None, "swept": None} if run_id else None

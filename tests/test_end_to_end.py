@@ -10,32 +10,12 @@ from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-
-
-def run_pipeline(args: list[str], tmp: Path, module: str = "pipeline") -> subprocess.CompletedProcess:
-    """Run `python -m <module> <args>` with outputs under ``tmp``; with tracking.uri unset the
-    MLflow store is ``tmp/mlflow.db`` (the default store lives in paths.outputs)."""
-    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"} | {"PYOPENGL_PLATFORM": "egl"}
-    return subprocess.run([sys.executable, "-m", module, f"paths.outputs={tmp}", *args], cwd=REPO, env=env,
-                          capture_output=True, text=True, timeout=900)
+from tests.conftest import REPO, mlflow_api, run_pipeline, tracked_runs as _runs
 
 
 @pytest.fixture(scope="module")
 def store(tmp_path_factory) -> Path:
     return tmp_path_factory.mktemp("e2e")
-
-
-@pytest.fixture(scope="module")
-def sweep_store(tmp_path_factory) -> Path:
-    return tmp_path_factory.mktemp("sweep")
-
-
-def _runs(store: Path, experiment: str):
-    import mlflow
-
-    mlflow.set_tracking_uri(f"sqlite:///{store}/mlflow.db")
-    return mlflow.search_runs(experiment_names=[experiment])
 
 
 def test_single_run_prints_summary_and_tracks(store):
@@ -76,11 +56,8 @@ def test_bad_override_fails_before_work(store, tmp_path):
     assert not (tmp_path / "cache").exists()
 
 
-def test_table2_sweep_and_report(sweep_store):
-    store = sweep_store
-    proc = run_pipeline(["+ablation=table2", "debug=default", "dataset.num_objects=1", "table2.short_steps=2",
-                         "table2.long_steps=4", "-m"], store)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+def test_table2_sweep_and_report(table2_store):
+    store = table2_store
     runs = _runs(store, "table2")
     parents = runs[runs["tags.obsguide.kind"] == "sweep"]
     children = runs[runs["tags.obsguide.kind"] == "job"]
@@ -131,56 +108,36 @@ def test_interrupted_sweep_resumes_without_recomputing_finished_entries(tmp_path
         assert not list(tmp_path.glob("cache/*/*/.tmp-*"))
 
 
-@pytest.mark.slow
-def test_parallel_jobs_share_entries(tmp_path):
-    proc = run_pipeline(["debug=default", "guidance.lambda_g=1,2", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", "-m"], tmp_path)
+@pytest.mark.parametrize("launcher", ["joblib", "submitit_local"])
+def test_launchers_run_a_two_job_sweep_into_one_parent_run(tmp_path, launcher):
+    """The launchers the README names: two jobs under one parent, named by their swept value,
+    sharing the prior's entries, and the parent's comparison of them."""
+    extra = ["hydra.launcher.n_jobs=2"] if launcher == "joblib" else []
+    proc = run_pipeline(["debug=default", "dataset.num_objects=1", "sampler.steps=2", "guidance.final_steps=2",
+                         "guidance.lambda_g=64,2048", f"hydra/launcher={launcher}", *extra, "-m"], tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert len(list((tmp_path / "cache" / "sample").glob("*/*/manifest.json"))) == 2 + 4
     runs = _runs(tmp_path, "obsguide")
-    assert (runs[runs["tags.obsguide.kind"] == "job"]["status"] == "FINISHED").sum() == 2
+    parents, children = runs[runs["tags.obsguide.kind"] == "sweep"], runs[runs["tags.obsguide.kind"] == "job"]
+    assert len(parents) == 1 and (children["status"] == "FINISHED").sum() == 2
+    assert set(children["tags.mlflow.parentRunId"]) == {parents.iloc[0]["run_id"]}
+    assert sorted(children["tags.mlflow.runName"]) == ["lambda_g=2048", "lambda_g=64"]
+    assert parents.iloc[0]["tags.mlflow.runName"] == "guidance.lambda_g"
+    assert len(list((tmp_path / "cache" / "sample").glob("*/*/manifest.json"))) == 1 + 2
+    comparison = Path(parents.iloc[0]["artifact_uri"].replace("file://", "")) / "comparison"
+    assert {"comparison.csv", "comparison.md", "comparison_cd.png", "comparison_table.json"} <= {
+        p.name for p in comparison.iterdir()}
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def test_mlflow_server_serves_parent_and_child_runs(sweep_store):
-    """Start `mlflow server` on loopback against the store the Table 2 sweep wrote; query its REST API."""
-    import json
-    import urllib.request
-
-    store = sweep_store
-    if not (store / "mlflow.db").exists():
-        pytest.skip("needs the sweep store of test_table2_sweep_and_report")
-    port = _free_port()
-    server = subprocess.Popen([str(Path(sys.executable).parent / "mlflow"), "server", "--backend-store-uri",
-                               f"sqlite:///{store}/mlflow.db", "--host", "127.0.0.1", "--port", str(port)],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    base = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.time() + 90
-        while time.time() < deadline:
-            try:
-                urllib.request.urlopen(f"{base}/health", timeout=2)
-                break
-            except OSError:
-                time.sleep(0.5)
-        exp = json.load(urllib.request.urlopen(f"{base}/api/2.0/mlflow/experiments/get-by-name?experiment_name=table2", timeout=10))
-        body = json.dumps({"experiment_ids": [exp["experiment"]["experiment_id"]], "max_results": 100}).encode()
-        req = urllib.request.Request(f"{base}/api/2.0/mlflow/runs/search", data=body, headers={"Content-Type": "application/json"})
-        runs = json.load(urllib.request.urlopen(req, timeout=10))["runs"]
-        tags = [{t["key"]: t["value"] for t in r["data"].get("tags", [])} for r in runs]
-        parents = [r["info"]["run_id"] for r, tg in zip(runs, tags) if tg.get("obsguide.kind") == "sweep"]
-        children = [tg for tg in tags if tg.get("obsguide.kind") == "job"]
-        assert len(parents) == 1 and len(children) == 5
-        assert all(tg["mlflow.parentRunId"] == parents[0] for tg in children)
-    finally:
-        server.terminate()
-        server.wait(timeout=30)
+def test_mlflow_server_serves_parent_and_child_runs(mlflow_server):
+    """`mlflow server` on loopback over the Table 2 sweep's store: its REST API lists one parent
+    and its five children."""
+    exp = mlflow_api(mlflow_server, "experiments/get-by-name?experiment_name=table2")["experiment"]
+    runs = mlflow_api(mlflow_server, "runs/search", {"experiment_ids": [exp["experiment_id"]], "max_results": 100})["runs"]
+    tags = [{t["key"]: t["value"] for t in r["data"].get("tags", [])} for r in runs]
+    parents = [r["info"]["run_id"] for r, tg in zip(runs, tags) if tg.get("obsguide.kind") == "sweep"]
+    children = [tg for tg in tags if tg.get("obsguide.kind") == "job"]
+    assert len(parents) == 1 and len(children) == 5
+    assert all(tg["mlflow.parentRunId"] == parents[0] for tg in children)
 
 
 def test_bench_writes_every_measured_key(tmp_path):

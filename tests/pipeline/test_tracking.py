@@ -155,9 +155,10 @@ def test_parent_run_hand_off(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) ->
     monkeypatch.delenv(PARENT_RUN_ENV, raising=False)
     assert read_parent_run(tmp_path) is None
     monkeypatch.setenv(PARENT_RUN_ENV, "from-env")
-    assert read_parent_run(tmp_path) == {"run_id": "from-env", "experiment": None, "uri": None}
-    write_parent_run(tmp_path, "from-file", "exp", "sqlite:////x.db")
-    assert read_parent_run(tmp_path) == {"run_id": "from-file", "experiment": "exp", "uri": "sqlite:////x.db"}
+    assert read_parent_run(tmp_path) == {"run_id": "from-env", "experiment": None, "uri": None, "swept": None}
+    write_parent_run(tmp_path, "from-file", "exp", "sqlite:////x.db", ["guidance.lambda_g"])
+    assert read_parent_run(tmp_path) == {"run_id": "from-file", "experiment": "exp", "uri": "sqlite:////x.db",
+                                         "swept": ["guidance.lambda_g"]}
 
 
 APP = '''

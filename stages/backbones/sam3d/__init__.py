@@ -1,0 +1,1 @@
+"""SAM 3D Objects' geometry stage behind the backbone interface (``backbone=sam3d``)."""

@@ -1,0 +1,1 @@
+"""TRELLIS' sparse-structure stage behind the backbone interface (``backbone=trellis``)."""

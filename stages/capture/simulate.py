@@ -1,0 +1,581 @@
+"""Simulated RGB-D captures: any mesh, a random placement in front of a camera and a depth sensor.
+
+`simulate_capture` writes the capture folder `stages.capture.io` reads (rgb.png, mask.png,
+depth.npy or depth.png, camera.json) plus `ground_truth.json` and `ground_truth.ply`:
+
+- ground_truth.json: mesh (the source file, or null for an in-memory mesh), mesh_in_camera
+  ("ground_truth.ply"), object_to_camera (the 4x4 similarity p_cam = s R p_can + t from the
+  canonical cube [-0.5, 0.5]^3 of `normalize_to_canonical(load_mesh(mesh), extent)` to the
+  camera frame in metres), scale (s), size_m (the object's largest bounding-box side), pose
+  (distance, elevation, yaw, tilt, roll, offset, up), settings (every setting, the sensor's
+  included), seed, attempts (placements tried) and sensor_dropped (pixels each rule removed).
+- ground_truth.ply: the normalised mesh placed by object_to_camera (geometry only, metres).
+
+Placement (world z is gravity "up"): the canonical object stands upright, turned by a uniform
+yaw about gravity and tilted by at most max_tilt_deg about a random horizontal axis; its
+largest side is uniform in size_range (metres); the camera looks at it from an elevation in
+elevation_range_deg, rolled by at most max_roll_deg, from a distance uniform in the part of
+distance_range where the largest side spans fill_range of the smaller image side; the object's
+centre is shifted by up to center_jitter of the half image. A placement is redrawn (at most
+max_tries in all) when a vertex projects within margin_px of the image border or behind the
+sensor's near range, when the silhouette has fewer than min_pixels pixels, or when fewer than
+half of min_pixels keep a depth reading.
+
+The clean depth and the mask come from casting one ray through each pixel centre (exact z of
+the first surface hit, and the hit triangle's normal); the photo is pyrender's shaded RGB of
+the mesh's colours or texture (`render_mesh`). Ray casting rather than the renderer's depth
+because the rasteriser's depth is read from one multisample position, not the pixel centre.
+
+Sensor (`apply_sensor`, applied to the clean z-depth; every drop rule looks at the clean
+depth): pixels are dropped outside depth_range; at grazing angles, where the angle between
+the pixel's ray and the surface normal exceeds max_incidence_deg (the simulator passes the
+exact angle, otherwise it is estimated from the depth's central differences); at depth edges
+(flying pixels), where a 4-neighbour's depth differs by more than edge_jump_footprints pixel
+footprints z / fx and, with drop_silhouette, where a 4-neighbour sees no surface; and in holes,
+a Poisson(holes_mean) number of discs of radius uniform in hole_radius_px centred on object
+pixels. The rest gets Gaussian z noise of standard deviation sigma_base + sigma_quadratic z^2
+and is then quantised: "metric" rounds z to depth_step, "disparity" rounds the disparity
+disparity_focal * disparity_baseline / z to disparity_subpixel (z steps growing as z^2),
+"none" keeps it. Readings that end up <= 0 are dropped.
+
+Writes are atomic: everything goes into a hidden temporary folder beside the output folder,
+renamed into place at the end; on any exception the temporary folder is removed.
+"""
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import io
+import json
+import math
+import os
+import secrets
+import shutil
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from PIL import Image
+from scipy.spatial.transform import Rotation
+
+from stages.atomic import atomic_write_bytes, atomic_write_json, fsync_dir
+from stages.capture.io import CAMERA_FILE, DEPTH_NPY, DEPTH_PNG, GROUND_TRUTH_FILE, MASK_FILE, RGB_FILE
+from stages.datasets.meshing import load_mesh, normalize_to_canonical
+from stages.rendering.cameras import Camera, look_at
+
+GROUND_TRUTH_MESH = "ground_truth.ply"
+QUANTIZATIONS = ("metric", "disparity", "none")
+DEPTH_FORMATS = ("npy", "png")
+
+
+class PlacementError(ValueError):
+    """No placement of the mesh satisfied the framing rules within max_tries."""
+
+
+class CaptureExistsError(FileExistsError):
+    """The output folder exists and is not empty, and overwriting was not asked for."""
+
+
+def _check_pair(name: str, pair: tuple[float, float], low: float) -> None:
+    """A (lo, hi) range with low <= lo <= hi."""
+    if len(pair) != 2 or not low <= pair[0] <= pair[1]:
+        raise ValueError(f"{name} must be (lo, hi) with {low} <= lo <= hi, got {pair}")
+
+
+@dataclass(frozen=True)
+class SensorModel:
+    """The depth sensor (see the module docstring for how each rule applies).
+
+    Fields:
+        sigma_base: constant part of the z-noise standard deviation (m).
+        sigma_quadratic: z^2 part of it (m per m^2): sigma(z) = sigma_base + sigma_quadratic z^2.
+        quantization: "metric", "disparity" or "none".
+        depth_step: the metric quantisation step (m).
+        disparity_baseline: stereo/projector baseline (m) of the disparity quantisation.
+        disparity_focal: focal length (px) of the disparity quantisation (the sensor's own).
+        disparity_subpixel: disparity step (px).
+        max_incidence_deg: pixels seeing the surface more obliquely than this are dropped.
+        edge_jump_footprints: depth jump to a 4-neighbour, in pixel footprints z / fx, above
+            which a pixel is a flying pixel and dropped.
+        drop_silhouette: also drop pixels with a 4-neighbour that sees no surface.
+        holes_mean: mean number of hole discs per image (Poisson).
+        hole_radius_px: (lo, hi) radius of a hole disc in pixels.
+        depth_range: (near, far) working range in metres; readings outside are dropped.
+    """
+
+    sigma_base: float = 0.001
+    sigma_quadratic: float = 0.0015
+    quantization: str = "metric"
+    depth_step: float = 0.001
+    disparity_baseline: float = 0.075
+    disparity_focal: float = 580.0
+    disparity_subpixel: float = 0.125
+    max_incidence_deg: float = 75.0
+    edge_jump_footprints: float = 5.0
+    drop_silhouette: bool = True
+    holes_mean: float = 1.0
+    hole_radius_px: tuple[float, float] = (2.0, 5.0)
+    depth_range: tuple[float, float] = (0.2, 4.0)
+
+    def __post_init__(self) -> None:
+        """Validate the settings (ValueError naming the field)."""
+        if self.quantization not in QUANTIZATIONS:
+            raise ValueError(f"sensor.quantization must be one of {QUANTIZATIONS}, got {self.quantization!r}")
+        for name in ("depth_step", "disparity_baseline", "disparity_focal", "disparity_subpixel", "edge_jump_footprints"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"sensor.{name} must be > 0, got {getattr(self, name)}")
+        if min(self.sigma_base, self.sigma_quadratic, self.holes_mean) < 0:
+            raise ValueError("sensor.sigma_base, sigma_quadratic and holes_mean must be >= 0")
+        _check_pair("sensor.hole_radius_px", self.hole_radius_px, 0.0)
+        _check_pair("sensor.depth_range", self.depth_range, 0.0)
+
+    def sigma(self, z: np.ndarray) -> np.ndarray:
+        """Standard deviation (m) of the z noise at depth z."""
+        return self.sigma_base + self.sigma_quadratic * np.square(z)
+
+
+@dataclass(frozen=True)
+class CaptureSettings:
+    """Image, placement and output settings of a simulated capture.
+
+    Fields:
+        width: image width (px).
+        height: image height (px).
+        focal: fx = fy (px).
+        principal_point: (cx, cy) in px, None for the image centre.
+        extent: the canonical object's largest side (the project's normalisation).
+        size_range: (lo, hi) of the object's largest side in metres.
+        distance_range: (lo, hi) camera-to-object-centre z distance in metres.
+        fill_range: (lo, hi) of the largest side's projected length over the smaller image side.
+        elevation_range_deg: (lo, hi) camera elevation above the object's horizon.
+        max_tilt_deg: largest tilt of the object away from gravity.
+        max_roll_deg: largest camera roll about its optical axis.
+        center_jitter: largest shift of the object's centre, in half image sizes.
+        margin_px: every vertex must project at least this far inside the image.
+        min_pixels: the silhouette's least pixel count.
+        max_tries: placements tried before PlacementError.
+        depth_format: "npy" (float32 metres) or "png" (uint16, metres = value * depth_scale).
+        depth_scale: metres per depth.png unit.
+        background: RGB in [0, 1] behind the object in the photo.
+        sensor: the depth sensor.
+    """
+
+    width: int = 320
+    height: int = 240
+    focal: float = 300.0
+    principal_point: tuple[float, float] | None = None
+    extent: float = 0.9
+    size_range: tuple[float, float] = (0.05, 0.40)
+    distance_range: tuple[float, float] = (0.4, 1.5)
+    fill_range: tuple[float, float] = (0.15, 0.75)
+    elevation_range_deg: tuple[float, float] = (5.0, 45.0)
+    max_tilt_deg: float = 10.0
+    max_roll_deg: float = 10.0
+    center_jitter: float = 0.1
+    margin_px: int = 2
+    min_pixels: int = 300
+    max_tries: int = 20
+    depth_format: str = "npy"
+    depth_scale: float = 0.001
+    background: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    sensor: SensorModel = field(default_factory=SensorModel)
+
+    def __post_init__(self) -> None:
+        """Validate the settings (ValueError naming the field)."""
+        if self.width < 8 or self.height < 8 or not self.focal > 0 or not self.extent > 0:
+            raise ValueError(f"width and height must be >= 8, focal and extent > 0, got {self.width}, {self.height}, "
+                             f"{self.focal}, {self.extent}")
+        if self.depth_format not in DEPTH_FORMATS:
+            raise ValueError(f"depth_format must be one of {DEPTH_FORMATS}, got {self.depth_format!r}")
+        if not self.depth_scale > 0 or self.max_tries < 1:
+            raise ValueError(f"depth_scale must be > 0 and max_tries >= 1, got {self.depth_scale}, {self.max_tries}")
+        for name in ("size_range", "distance_range", "fill_range", "elevation_range_deg"):
+            _check_pair(name, getattr(self, name), 1e-9 if name != "elevation_range_deg" else -90.0)
+
+    @property
+    def K(self) -> np.ndarray:
+        """The 3x3 intrinsics."""
+        cx, cy = self.principal_point if self.principal_point is not None else (self.width / 2, self.height / 2)
+        return np.array([[self.focal, 0.0, cx], [0.0, self.focal, cy], [0.0, 0.0, 1.0]])
+
+
+@dataclass
+class Placement:
+    """One drawn object pose in the camera frame.
+
+    Fields:
+        object_to_camera: (4, 4) similarity from the canonical frame to the camera frame (m).
+        scale: its scale s (metres per canonical unit).
+        size_m: the object's largest bounding-box side (m).
+        distance_m: z of the object's centre in the camera frame.
+        elevation_deg: camera elevation above the object's horizon.
+        yaw_deg: object rotation about gravity.
+        tilt_deg: object tilt away from gravity.
+        roll_deg: camera roll about its optical axis.
+        offset_px: (2,) image shift of the object's centre from the principal point.
+        up: (3,) gravity "up" in camera axes.
+    """
+
+    object_to_camera: np.ndarray
+    scale: float
+    size_m: float
+    distance_m: float
+    elevation_deg: float
+    yaw_deg: float
+    tilt_deg: float
+    roll_deg: float
+    offset_px: np.ndarray
+    up: np.ndarray
+
+    def to_json(self) -> dict:
+        """The pose part of ground_truth.json."""
+        return {"distance_m": self.distance_m, "elevation_deg": self.elevation_deg, "yaw_deg": self.yaw_deg,
+                "tilt_deg": self.tilt_deg, "roll_deg": self.roll_deg, "offset_px": self.offset_px.tolist(),
+                "up": self.up.tolist()}
+
+
+@dataclass
+class SensorOutput:
+    """The sensor's depth and what it dropped.
+
+    Fields:
+        depth: (H, W) float64 measured z-depth in metres, 0 where there is no reading.
+        dropped: pixels with a surface removed by each rule ("range", "grazing", "edges",
+            "holes"; a pixel may count under several).
+    """
+
+    depth: np.ndarray
+    dropped: dict[str, int]
+
+
+# Sensor -------------------------------------------------------------------------------------
+
+
+def _camera_points(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(H, W, 3) camera-frame points of every pixel (pixel centres at integer + 0.5)."""
+    rows, cols = np.indices(depth.shape)
+    x = (cols + 0.5 - K[0, 2]) / K[0, 0] * depth
+    y = (rows + 0.5 - K[1, 2]) / K[1, 1] * depth
+    return np.stack([x, y, depth], axis=-1)
+
+
+def _neighbours(array: np.ndarray) -> list[np.ndarray]:
+    """The 4-neighbours of every pixel (edge-replicated: the image border has no neighbour outside)."""
+    padded = np.pad(array, [(1, 1), (1, 1)] + [(0, 0)] * (array.ndim - 2), mode="edge")
+    return [padded[1:-1, 2:], padded[1:-1, :-2], padded[2:, 1:-1], padded[:-2, 1:-1]]
+
+
+def incidence_deg(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(H, W) angle in degrees between each pixel's ray and the surface normal estimated by
+    central differences of the back-projected depth; NaN where a 4-neighbour has no surface."""
+    valid = depth > 0
+    ray = _camera_points(depth, K)
+    right, left, down, up = _neighbours(ray)
+    normal = np.cross(right - left, down - up)
+    norms = np.linalg.norm(normal, axis=-1) * np.linalg.norm(ray, axis=-1)
+    known = valid & np.logical_and.reduce(_neighbours(valid)) & (norms > 0)
+    cos = np.abs(np.sum(normal * ray, axis=-1)) / np.where(known, norms, 1.0)
+    return np.where(known, np.degrees(np.arccos(np.clip(cos, 0.0, 1.0))), np.nan)
+
+
+def flying_pixels(depth: np.ndarray, K: np.ndarray, sensor: SensorModel) -> np.ndarray:
+    """(H, W) bool: pixels at depth edges (see SensorModel.edge_jump_footprints, drop_silhouette)."""
+    valid = depth > 0
+    limit = sensor.edge_jump_footprints * depth / K[0, 0]
+    edge = np.zeros(depth.shape, dtype=bool)
+    for z, ok in zip(_neighbours(depth), _neighbours(valid)):
+        edge |= valid & ok & (np.abs(depth - z) > limit)
+        if sensor.drop_silhouette:
+            edge |= valid & ~ok
+    return edge
+
+
+def _holes(valid: np.ndarray, sensor: SensorModel, rng: np.random.Generator) -> np.ndarray:
+    """(H, W) bool: a Poisson number of discs around random pixels with a surface."""
+    count = int(rng.poisson(sensor.holes_mean))
+    holes = np.zeros(valid.shape, dtype=bool)
+    candidates = np.flatnonzero(valid)
+    if count == 0 or len(candidates) == 0:
+        return holes
+    rows, cols = np.indices(valid.shape)
+    for centre, radius in zip(rng.choice(candidates, count), rng.uniform(*sensor.hole_radius_px, count)):
+        r, c = divmod(int(centre), valid.shape[1])
+        holes |= (rows - r) ** 2 + (cols - c) ** 2 <= radius ** 2
+    return holes
+
+
+def quantize(z: np.ndarray, sensor: SensorModel) -> np.ndarray:
+    """Depth after the sensor's quantisation (values <= 0 stay 0)."""
+    positive = z > 0
+    if sensor.quantization == "metric":
+        out = np.round(z / sensor.depth_step) * sensor.depth_step
+    elif sensor.quantization == "disparity":
+        fb = sensor.disparity_focal * sensor.disparity_baseline
+        disparity = np.round(fb / np.where(positive, z, 1.0) / sensor.disparity_subpixel) * sensor.disparity_subpixel
+        out = fb / np.where(disparity > 0, disparity, np.inf)
+    else:
+        out = z.copy()
+    return np.where(positive, out, 0.0)
+
+
+def apply_sensor(depth: np.ndarray, K: np.ndarray, sensor: SensorModel, rng: np.random.Generator,
+                 incidence: np.ndarray | None = None) -> SensorOutput:
+    """The sensor's reading of a clean z-depth map (0 = no surface); see the module docstring.
+
+    `incidence` (degrees, NaN = unknown) is estimated from the depth by `incidence_deg` when
+    not given (the simulator passes the exact angles of its ray casting).
+    """
+    z = np.asarray(depth, dtype=np.float64)
+    valid = z > 0
+    angles = incidence_deg(z, K) if incidence is None else incidence
+    dropped = {
+        "range": valid & ((z < sensor.depth_range[0]) | (z > sensor.depth_range[1])),
+        "grazing": valid & (np.nan_to_num(angles, nan=0.0) > sensor.max_incidence_deg),
+        "edges": flying_pixels(z, K, sensor),
+        "holes": valid & _holes(valid, sensor, rng),
+    }
+    measured = quantize(z + rng.standard_normal(z.shape) * sensor.sigma(z), sensor)
+    keep = valid & ~np.logical_or.reduce(list(dropped.values())) & (measured > 0)
+    return SensorOutput(depth=np.where(keep, measured, 0.0), dropped={k: int(v.sum()) for k, v in dropped.items()})
+
+
+# Placement ----------------------------------------------------------------------------------
+
+
+def _distance_interval(size: float, settings: CaptureSettings) -> tuple[float, float]:
+    """Distances at which the largest side spans fill_range of the smaller image side."""
+    side = min(settings.width, settings.height)
+    near = size * settings.focal / (settings.fill_range[1] * side)
+    far = size * settings.focal / (settings.fill_range[0] * side)
+    return max(near, settings.distance_range[0]), min(far, settings.distance_range[1])
+
+
+def _world_to_camera(elevation_deg: float, roll_deg: float) -> np.ndarray:
+    """Rotation from the world (z = gravity up, object at the origin) to the rolled camera."""
+    e = math.radians(elevation_deg)
+    cam_to_world = look_at(np.array([math.cos(e), 0.0, math.sin(e)]))[:3, :3]
+    roll = Rotation.from_rotvec([0.0, 0.0, math.radians(roll_deg)]).as_matrix()
+    return (cam_to_world @ roll).T
+
+
+def sample_placement(settings: CaptureSettings, rng: np.random.Generator) -> Placement | None:
+    """One random placement (module docstring), or None when the drawn size fits no distance."""
+    size = rng.uniform(*settings.size_range)
+    near, far = _distance_interval(size, settings)
+    if near > far:
+        return None
+    distance, yaw, tilt = rng.uniform(near, far), rng.uniform(0.0, 360.0), rng.uniform(0.0, settings.max_tilt_deg)
+    axis_angle = rng.uniform(0.0, 2 * math.pi)
+    elevation, roll = rng.uniform(*settings.elevation_range_deg), rng.uniform(-settings.max_roll_deg, settings.max_roll_deg)
+    offset = rng.uniform(-1.0, 1.0, 2) * settings.center_jitter * np.array([settings.width, settings.height]) / 2
+    tilt_axis = np.array([math.cos(axis_angle), math.sin(axis_angle), 0.0])
+    object_rotation = Rotation.from_rotvec(tilt_axis * math.radians(tilt)).as_matrix() @ \
+        Rotation.from_rotvec([0.0, 0.0, math.radians(yaw)]).as_matrix()
+    world_to_camera = _world_to_camera(elevation, roll)
+    scale = size / settings.extent
+    T = np.eye(4)
+    T[:3, :3] = scale * world_to_camera @ object_rotation
+    T[:3, 3] = [offset[0] * distance / settings.focal, offset[1] * distance / settings.focal, distance]
+    return Placement(object_to_camera=T, scale=scale, size_m=size, distance_m=distance, elevation_deg=elevation,
+                     yaw_deg=yaw, tilt_deg=tilt, roll_deg=roll, offset_px=offset, up=world_to_camera[:, 2].copy())
+
+
+def _in_frame(vertices: np.ndarray, settings: CaptureSettings) -> bool:
+    """Every vertex is in front of the sensor's near range and margin_px inside the image."""
+    z = vertices[:, 2]
+    if z.min() <= settings.sensor.depth_range[0]:
+        return False
+    K, m = settings.K, settings.margin_px
+    u = K[0, 0] * vertices[:, 0] / z + K[0, 2]
+    v = K[1, 1] * vertices[:, 1] / z + K[1, 2]
+    return bool(u.min() >= m and u.max() <= settings.width - m and v.min() >= m and v.max() <= settings.height - m)
+
+
+def ray_cast_depth(mesh: trimesh.Trimesh, K: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """Exact z-depth (0 = no surface) and incidence angle in degrees (NaN = no surface) of the
+    first surface hit by each pixel-centre ray of a camera at the origin (OpenCV axes)."""
+    rows, cols = np.indices((height, width))
+    rays = np.stack([(cols + 0.5 - K[0, 2]) / K[0, 0], (rows + 0.5 - K[1, 2]) / K[1, 1], np.ones((height, width))],
+                    axis=-1).reshape(-1, 3)
+    faces, hit, points = mesh.ray.intersects_id(np.zeros_like(rays), rays, multiple_hits=False, return_locations=True)
+    depth, incidence = np.zeros(width * height), np.full(width * height, np.nan)
+    depth[hit] = points[:, 2]
+    cos = np.abs(np.sum(mesh.face_normals[faces] * rays[hit], axis=1)) / np.linalg.norm(rays[hit], axis=1)
+    incidence[hit] = np.degrees(np.arccos(np.clip(cos, 0.0, 1.0)))
+    return depth.reshape(height, width), incidence.reshape(height, width)
+
+
+@dataclass
+class _Shot:
+    """A placement that passed the framing rules, with its ray-cast mask and sensor reading
+    (the photo is rendered once a shot is kept)."""
+
+    placement: Placement
+    mesh: trimesh.Trimesh
+    mask: np.ndarray
+    sensor: SensorOutput
+    attempt: int = 0
+
+
+def _try_placement(canonical: trimesh.Trimesh, settings: CaptureSettings, pose_rng: np.random.Generator,
+                   sensor_rng: np.random.Generator) -> _Shot | str:
+    """One placement with its reading, or why it was rejected."""
+    placement = sample_placement(settings, pose_rng)
+    if placement is None:
+        return "no distance fits the size"
+    placed = canonical.copy()
+    placed.apply_transform(placement.object_to_camera)
+    if not _in_frame(placed.vertices, settings):
+        return "leaves the image"
+    depth, incidence = ray_cast_depth(placed, settings.K, settings.width, settings.height)
+    if (depth > 0).sum() < settings.min_pixels:
+        return "too few pixels"
+    reading = apply_sensor(depth, settings.K, settings.sensor, sensor_rng, incidence)
+    if (reading.depth > 0).sum() < settings.min_pixels / 2:
+        return "too few depth readings"
+    return _Shot(placement, placed, depth > 0, reading)
+
+
+def _shoot(canonical: trimesh.Trimesh, settings: CaptureSettings, seed: int) -> _Shot:
+    """Draw placements until one frames the object well (PlacementError after max_tries)."""
+    pose_rng, sensor_rng = np.random.default_rng([seed, 0]), np.random.default_rng([seed, 1])
+    reasons: dict[str, int] = {}
+    for attempt in range(1, settings.max_tries + 1):
+        shot = _try_placement(canonical, settings, pose_rng, sensor_rng)
+        if isinstance(shot, _Shot):
+            shot.attempt = attempt
+            return shot
+        reasons[shot] = reasons.get(shot, 0) + 1
+    raise PlacementError(f"could not frame the mesh in a {settings.width}x{settings.height} image in "
+                         f"{settings.max_tries} tries ({reasons}); widen size_range, distance_range or fill_range, "
+                         "or enlarge the image")
+
+
+def _photo(shot: _Shot, settings: CaptureSettings) -> np.ndarray:
+    """The rendered RGB photo of the placed mesh (its colours or texture)."""
+    from stages.rendering.render import render_mesh
+
+    camera = Camera(settings.K, np.eye(4), settings.width, settings.height)
+    return render_mesh(shot.mesh, camera, settings.background).rgb
+
+
+# Writing ------------------------------------------------------------------------------------
+
+
+def _check_target(out_dir: Path, overwrite: bool) -> None:
+    """Refuse a file, or a non-empty folder unless overwriting."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise CaptureExistsError(f"{out_dir}: exists and is not a folder")
+    if out_dir.is_dir() and any(out_dir.iterdir()) and not overwrite:
+        raise CaptureExistsError(f"{out_dir}: folder exists and is not empty (set overwrite=true to replace it)")
+
+
+@contextlib.contextmanager
+def _staged_folder(out_dir: Path, overwrite: bool) -> Iterator[Path]:
+    """A fresh hidden folder beside out_dir, renamed to out_dir on success, removed on failure."""
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_dir.parent / f".{out_dir.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}"
+    tmp.mkdir()
+    try:
+        yield tmp
+        _check_target(out_dir, overwrite)
+        _publish(tmp, out_dir)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _publish(tmp: Path, out_dir: Path) -> None:
+    """Rename tmp to out_dir, moving an existing out_dir aside first and deleting it after."""
+    aside = None
+    if out_dir.is_dir() and any(out_dir.iterdir()):
+        aside = out_dir.parent / f".{out_dir.name}.old-{os.getpid()}-{secrets.token_hex(4)}"
+        os.rename(out_dir, aside)
+    os.rename(tmp, out_dir)
+    fsync_dir(out_dir.parent)
+    if aside is not None:
+        shutil.rmtree(aside, ignore_errors=True)
+
+
+def _png_bytes(array: np.ndarray) -> bytes:
+    """PNG encoding of a uint8 or uint16 array."""
+    buffer = io.BytesIO()
+    Image.fromarray(array).save(buffer, format="PNG")
+    return buffer.getvalue()
+
+
+def _npy_bytes(array: np.ndarray) -> bytes:
+    """.npy encoding of an array."""
+    buffer = io.BytesIO()
+    np.save(buffer, array, allow_pickle=False)
+    return buffer.getvalue()
+
+
+def _write_depth(folder: Path, depth: np.ndarray, settings: CaptureSettings) -> None:
+    """depth.npy (float32 metres) or depth.png (uint16 units of depth_scale; 0 beyond 65535)."""
+    if settings.depth_format == "npy":
+        atomic_write_bytes(folder / DEPTH_NPY, _npy_bytes(depth.astype(np.float32)))
+        return
+    units = np.round(depth / settings.depth_scale)
+    atomic_write_bytes(folder / DEPTH_PNG, _png_bytes(np.where(units <= 65535, units, 0).astype(np.uint16)))
+
+
+def _camera_json(shot: _Shot, settings: CaptureSettings) -> dict:
+    """The camera.json content."""
+    data = {"K": settings.K.tolist(), "up": shot.placement.up.tolist()}
+    if settings.depth_format == "png":
+        data["depth_scale"] = settings.depth_scale
+    return data
+
+
+def _ground_truth_json(shot: _Shot, settings: CaptureSettings, seed: int, source: str | None) -> dict:
+    """The ground_truth.json content."""
+    p = shot.placement
+    return {"mesh": source, "mesh_in_camera": GROUND_TRUTH_MESH, "object_to_camera": p.object_to_camera.tolist(),
+            "scale": p.scale, "size_m": p.size_m, "extent": settings.extent, "pose": p.to_json(),
+            "settings": json.loads(json.dumps(dataclasses.asdict(settings))), "seed": seed, "attempts": shot.attempt,
+            "sensor_dropped": shot.sensor.dropped}
+
+
+def _write_capture(folder: Path, shot: _Shot, rgb: np.ndarray, settings: CaptureSettings, seed: int,
+                   source: str | None) -> None:
+    """Every file of the capture folder."""
+    atomic_write_bytes(folder / RGB_FILE, _png_bytes(rgb))
+    atomic_write_bytes(folder / MASK_FILE, _png_bytes(shot.mask.astype(np.uint8) * 255))
+    _write_depth(folder, shot.sensor.depth, settings)
+    atomic_write_json(folder / CAMERA_FILE, _camera_json(shot, settings))
+    geometry = trimesh.Trimesh(shot.mesh.vertices, shot.mesh.faces, process=False)
+    atomic_write_bytes(folder / GROUND_TRUTH_MESH, geometry.export(file_type="ply"))
+    atomic_write_json(folder / GROUND_TRUTH_FILE, _ground_truth_json(shot, settings, seed, source))
+
+
+def simulate_capture(mesh: str | Path | trimesh.Trimesh, out_dir: str | Path,
+                     settings: CaptureSettings = CaptureSettings(), seed: int = 0, overwrite: bool = False) -> Path:
+    """Write a simulated capture of `mesh` (a file or a Trimesh) to out_dir; return out_dir.
+
+    The mesh is normalised with `normalize_to_canonical(mesh, settings.extent)` first. Raises
+    CaptureExistsError for a non-empty out_dir unless overwrite, PlacementError when no
+    placement frames the object, MeshError for an unusable mesh file.
+    """
+    out_dir = Path(out_dir)
+    _check_target(out_dir, overwrite)
+    source = None if isinstance(mesh, trimesh.Trimesh) else str(Path(mesh).resolve())
+    loaded = mesh if isinstance(mesh, trimesh.Trimesh) else load_mesh(mesh)
+    shot = _shoot(normalize_to_canonical(loaded, settings.extent), settings, seed)
+    rgb = _photo(shot, settings)
+    with _staged_folder(out_dir, overwrite) as tmp:
+        _write_capture(tmp, shot, rgb, settings, seed, source)
+    return out_dir
+
+
+def _tuples(value: object) -> object:
+    """Lists (from a config) as tuples, recursively."""
+    return tuple(_tuples(v) for v in value) if isinstance(value, list) else value
+
+
+def settings_from_config(config: Mapping) -> CaptureSettings:
+    """CaptureSettings from a plain mapping (e.g. the resolved `capture` group of the config)."""
+    values = {k: _tuples(v) for k, v in config.items() if k != "sensor"}
+    sensor = SensorModel(**{k: _tuples(v) for k, v in dict(config.get("sensor") or {}).items()})
+    return CaptureSettings(**values, sensor=sensor)

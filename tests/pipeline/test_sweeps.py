@@ -1,0 +1,50 @@
+"""Sweep naming and the parent's comparison, from Hydra's own override syntax."""
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+from omegaconf import OmegaConf
+
+from pipeline.sweeps import (comparison_plot, comparison_rows, job_name, param_key, rows_markdown, swept_keys,
+                             sweep_description, sweep_name)
+
+
+def _launch(task: list[str], params: dict | None = None, sweep_name: str | None = None):
+    return OmegaConf.create({"hydra": {"overrides": {"task": task}, "sweeper": {"params": params or {}}},
+                             "tracking": {"sweep_name": sweep_name}})
+
+
+def test_swept_keys_come_from_sweep_overrides_and_sweeper_params_but_never_paths_or_debug():
+    cfg = _launch(["debug=default", "paths.outputs=/x", "guidance.lambda_g=64,2048", "guidance.through_network=true,false",
+                   "tracking.uri=sqlite:////y.db", "seed=1"], {"+table2_row": "a,b"})
+    assert swept_keys(cfg) == ["guidance.lambda_g", "guidance.through_network", "+table2_row"]
+    assert sweep_name(cfg) == "guidance.lambda_g x guidance.through_network x +table2_row"
+    assert sweep_name(_launch(["x=1,2"], sweep_name="table2")) == "table2"
+    text = sweep_description(cfg)
+    assert "| `guidance.lambda_g` | 64,2048 |" in text and "paths.outputs=/x" in text and "`paths.outputs`" not in text
+
+
+def test_children_are_named_by_their_swept_values_only():
+    task = ["debug=default", "paths.outputs=/some/folder", "tracking.uri=sqlite:////y.db", "guidance.lambda_g=64",
+            "guidance.through_network=false", "+table2_row=1_baseline"]
+    keys = ["guidance.lambda_g", "guidance.through_network"]
+    assert job_name(task, keys) == "lambda_g=64, through_network=false"
+    assert job_name(task, ["+table2_row"]) == "table2_row=1_baseline"
+    assert job_name(["a.lr=1", "b.lr=2"], ["a.lr", "b.lr"]) == "a.lr=1, b.lr=2"
+    assert job_name(task, None) == "guidance.lambda_g=64, guidance.through_network=false, +table2_row=1_baseline"
+    assert job_name(["debug=default", "paths.outputs=/x"], None) == "default"
+    assert param_key("+table2_row") == "sweep.table2_row"
+
+
+def _child(name: str, lam: str, cd: float):
+    return SimpleNamespace(info=SimpleNamespace(run_name=name, status="FINISHED"),
+                           data=SimpleNamespace(params={param_key("guidance.lambda_g"): lam}, metrics={"cd": cd, "iou": 0.5}))
+
+
+def test_the_comparison_has_a_row_per_child_the_best_cd_in_bold_and_a_plot(tmp_path):
+    children = [_child("lambda_g=64", "64", 9.0), _child("lambda_g=2048", "2048", 4.5)]
+    rows = comparison_rows(children, ["guidance.lambda_g"])
+    assert [r["guidance.lambda_g"] for r in rows] == ["64", "2048"] and rows[1]["cd"] == 4.5
+    md = rows_markdown(rows, "t")
+    assert "**4.5**" in md and md.count("\n| lambda_g=") == 2
+    assert comparison_plot(rows, ["guidance.lambda_g"], tmp_path / "cd.png").is_file()
