@@ -18,6 +18,17 @@ tables:
       - {id: 3_lambda_f2, md: "(+) λf = 2", tex: '(+) $\lambda_f = 2$', paper_cd: 3.54, paper_lpips: 0.275}
       - {id: 4_steps200, md: "(+) Increase steps to 200", tex: "(+) Increase steps to 200", paper_cd: 0.98, paper_lpips: 0.228}
       - {id: 5_cooldown, md: "(+) Guidance weight cooldown", tex: "(+) Guidance weight cooldown", paper_cd: 1.45, paper_lpips: 0.220}
+  validation:
+    rows:   # docs/guidance.md: the cumulative path to the defaults, then three alternatives
+      - {id: 1_previous_default, md: "previous default (voxel, margin 1, through network, λg 64, λf 2, CFG 1)", tex: "previous default"}
+      - {id: 2_jacobian_free, md: "(+) Jacobian-free, λg 2048, λf 1", tex: "(+) Jacobian-free"}
+      - {id: 3_subvoxel, md: "(+) sub-voxel likelihood (band 1)", tex: "(+) sub-voxel likelihood"}
+      - {id: 4_background, md: "(+) background rays, band 1.25", tex: "(+) background rays"}
+      - {id: 5_cfg2, md: "(+) CFG 2", tex: "(+) CFG 2"}
+      - {id: 6_final_projection, md: "(+) 20 final projection steps = default", tex: "(+) final projection (default)"}
+      - {id: 7_through_network, md: "default, through the network (λg 1024)", tex: "default through the network"}
+      - {id: 8_inner_steps4, md: "default, 4 inner steps", tex: "default, 4 inner steps"}
+      - {id: 9_lambda_g512, md: "default, λg 512", tex: "default, lambda_g 512"}
   table1:
     methods:   # method name -> row label, in the paper's order
       - {name: prior, label: "Prior (SAM 3D role)"}

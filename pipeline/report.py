@@ -93,13 +93,16 @@ def _tex_cell(cell: Cell, best: float | None) -> str:
     return f"\\textbf{{{text}}}" if best is not None and cell.value == best else text
 
 
-def table2(frame, perceptual: str, spec: DictConfig) -> dict:
-    """Rows of the paper's Table 2 (``spec.rows``) with the paper's numbers alongside."""
+def rows_table(frame, perceptual: str, spec: DictConfig) -> dict:
+    """A table of named rows (``spec.rows``: id = the runs' ablation_row param, md / tex labels,
+    and the paper's CD / LPIPS alongside when the spec gives them)."""
     rows = []
     for row in spec.rows:
         run = _pick(frame, ablation_row=row.id)
-        rows.append({"label": row.md, "tex": row.tex, "cells": _values(run, perceptual),
-                     "paper": {"cd": row.paper_cd, "lpips": row.paper_lpips}, "found": run is not None})
+        entry = {"label": row.md, "tex": row.tex, "cells": _values(run, perceptual), "found": run is not None}
+        if "paper_cd" in row:
+            entry["paper"] = {"cd": row.paper_cd, "lpips": row.paper_lpips}
+        rows.append(entry)
     return {"rows": rows, "metrics": ["cd", "sd", "perceptual", "iou"]}
 
 
@@ -234,8 +237,9 @@ def build(table_name: str, uri: str, experiment: str, cfg: DictConfig) -> tuple[
                          f"(python -m pipeline +ablation={table_name} -m)")
     col = perceptual_column(frame)
     name = col.split(".", 1)[1]
-    builder = {"table2": table2, "table1": table1}.get(table_name, sweep_table)
-    table = builder(frame, col, cfg.tables.get(table_name))
+    spec = cfg.tables.get(table_name)
+    builder = table1 if table_name == "table1" else rows_table if spec is not None and "rows" in spec else sweep_table
+    table = builder(frame, col, spec)
     table["caption"] = caption(cfg.caption, frame, name)
     return table, name
 
@@ -258,7 +262,7 @@ def main(cfg: DictConfig) -> None:
     from pipeline.tracking import resolve_tracking_uri
 
     uri = resolve_tracking_uri(cfg.tracking.uri, cfg.paths.outputs)
-    experiment = cfg.experiment or (cfg.table if cfg.table in ("table1", "table2") else f"ablation_{cfg.table}")
+    experiment = cfg.experiment or (cfg.table if cfg.table in cfg.tables else f"ablation_{cfg.table}")
     table, perceptual = build(cfg.table, uri, experiment, cfg)
     stem = cfg.experiment or cfg.table
     md = write_all(cfg.table, table, perceptual, Path(cfg.paths.tables), stem)

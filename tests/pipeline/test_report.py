@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pandas as pd
 
-from pipeline.report import caption, levels, table2, write_all
+from pipeline.report import caption, levels, rows_table, write_all
 from tests.conftest import compose_config
 
 
@@ -15,7 +15,7 @@ def _frame(rows: list[str]) -> pd.DataFrame:
 
 def test_table2_keeps_the_paper_rows_and_says_missing(tmp_path):
     cfg = compose_config(name="report")
-    table = table2(_frame(["1_baseline", "2_lambda_g4"]), "metrics.stlpips_alex", cfg.tables.table2)
+    table = rows_table(_frame(["1_baseline", "2_lambda_g4"]), "metrics.stlpips_alex", cfg.tables.table2)
     table["caption"] = caption(cfg.caption, _frame(["1_baseline"]), "stlpips_alex")
     assert [r["found"] for r in table["rows"]] == [True, True, False, False, False]
     md = write_all("table2", table, "stlpips_alex", tmp_path, stem="table2_margin1")

@@ -1,0 +1,13 @@
+# `python -m pipeline.figure`: the README's picture (ground truth | prior | method) from the pipeline's entries.
+defaults:
+  - config
+  - _self_
+figure:
+  objects: 4                         # the first N objects of the dataset
+  size: 160                          # pixels per rendered cell
+  out: ${repo_root:}/docs/figures/overview.png
+tracking:
+  enabled: false
+hydra:
+  run:
+    dir: ${paths.outputs}/hydra/figure/${now:%Y-%m-%d_%H-%M-%S}

@@ -1,0 +1,65 @@
+"""`python -m pipeline.figure`: the README's picture, regenerated from the pipeline's own entries.
+
+For the first `figure.objects` objects of the configured experiment (any override applies):
+the ground truth, the prior and the configured method, rendered from one oblique view each,
+with the object id and both CDs under the row; written to `figure.out` (a small PNG).
+"""
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import hydra
+import numpy as np
+from omegaconf import DictConfig, open_dict
+from PIL import Image, ImageDraw, ImageFont
+
+from pipeline import config as _config  # noqa: F401  (registers ${repo_root:})
+from pipeline.cache import atomic_write_bytes
+from pipeline.experiment import Experiment
+from pipeline.graph import BASELINE_PREFIX, METHOD_PREFIX, RENDER
+from stages.datasets.meshing import load_mesh
+from stages.metrics.heatmaps import render_views
+from stages.rendering.cameras import orbit_camera
+
+CAPTION = 22
+
+
+def _row(meshes: list, size: int) -> np.ndarray:
+    camera = orbit_camera(35.0, 25.0, 1.6, size, size, 280.0 * size / 256)
+    return np.concatenate([render_views(m, [camera])[0] for m in meshes], axis=1)
+
+
+@hydra.main(config_path="../conf", config_name="figure", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    """Run (or reuse) the experiment on the first objects and draw ground truth | prior | method."""
+    with open_dict(cfg):
+        cfg.dataset.num_objects = cfg.figure.objects
+        cfg.summary.prior_baseline = True
+    experiment = Experiment(cfg)
+    outcome = experiment.run()
+    ex, size = experiment.executor, cfg.figure.size
+    method_decode = ex.graph.node(ex.graph.results[METHOD_PREFIX]).upstream["decode"]
+    prior_decode = ex.graph.node(ex.graph.results[BASELINE_PREFIX]).upstream["decode"]
+    font = ImageFont.load_default(size=15)
+    rows = []
+    for i, spec in enumerate(experiment.objects):
+        meshes = [load_mesh(ex.artifact(RENDER, i).gt_path), ex.artifact(prior_decode, i).mesh,
+                  ex.artifact(method_decode, i).mesh]
+        strip = Image.fromarray(np.concatenate([_row(meshes, size), np.full((CAPTION, 3 * size, 3), 255, np.uint8)]))
+        ImageDraw.Draw(strip).text((6, size + 3), f"{spec.object_id}: prior CD {outcome.prior_rows[i]['cd']:.1f}, "
+                                   f"{cfg.method.name} CD {outcome.rows[i]['cd']:.1f}", fill="black", font=font)
+        rows.append(np.asarray(strip))
+    head = Image.new("RGB", (3 * size, CAPTION), "white")
+    for k, title in enumerate(("ground truth", "prior", cfg.method.name)):
+        ImageDraw.Draw(head).text((k * size + 6, 3), title, fill="black", font=font)
+    picture = Image.fromarray(np.concatenate([np.asarray(head), *rows]))
+    out = Path(cfg.figure.out)
+    buffer = io.BytesIO()
+    picture.save(buffer, format="PNG", optimize=True)
+    atomic_write_bytes(out, buffer.getvalue())
+    print(f"wrote {out} ({picture.width}x{picture.height})")
+
+
+if __name__ == "__main__":
+    main()
