@@ -17,7 +17,7 @@ train:
   kl_weight: 1.0e-4
   flow_steps: 3600
   flow_batch: 48
-  flow_lr: 1.0e-3           # 1e-3 beat 4e-4 clearly in 500-step trials (README)
+  flow_lr: 1.0e-3           # 1e-3 beat 4e-4 clearly in 500-step trials (docs/embedded_backbone.md)
   cond_dropout: 0.1
   pointmap_prob: 0.5
   ema_decay: 0.998

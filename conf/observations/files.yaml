@@ -4,7 +4,7 @@
 # Non-finite points are dropped and counted; a file with no point inside the cube is refused.
 # They replace the rays of `ours`, `ours_mv` and `spacecontrol`; the conditioning image and the
 # pointmap of `matching_cond` still come from the render stage. The cache key holds the files'
-# content hash (observations.content_sha256 is filled in by the runner; do not set it).
+# content hash (observations.content_sha256 is filled in before any work; do not set it).
 source: files
 root: ???
 content_sha256: null
