@@ -33,6 +33,7 @@ class Node:
         replace: dotted config keys and the values this node computes under.
         branch: metric prefix of the results this node leads to ("" for the method, "prior_"
             for the baseline), or None for nodes every branch shares; labels its figures.
+        optional: the node runs only when a later node reads it (an input some methods need).
     """
 
     name: str
@@ -40,6 +41,7 @@ class Node:
     upstream: Mapping[str, str] = field(default_factory=dict)
     replace: Mapping[str, Any] = field(default_factory=dict)
     branch: str | None = None
+    optional: bool = False
 
 
 @dataclass(frozen=True)
@@ -104,13 +106,16 @@ class Executor:
         self.graph, self.ctx, self.objects, self.cache = graph, ctx, list(objects), cache
         self.runs: dict[str, NodeRun] = {}
         self._loaded: dict[str, dict[str, Any]] = {}
-        self._readers = {n.name: sum(n.name in self._upstream(m).values() for m in graph.nodes) for n in graph.nodes}
+        self._cfgs = {node.name: self._node_cfg(node) for node in graph.nodes}
+        self._stages = {node.name: declaration(node.module, self._cfgs[node.name]) for node in graph.nodes}
+        self._providers = {node.name: {need: node.upstream.get(need, need) for need in self._stages[node.name].needs}
+                           for node in graph.nodes}
+        self._readers = {n.name: sum(n.name in self._providers[m.name].values() for m in graph.nodes) for n in graph.nodes}
 
     def _upstream(self, node: Node) -> dict[str, str]:
-        stage = declaration(node.module, self.node_cfg(node))
-        return {need: node.upstream.get(need, need) for need in stage.needs}
+        return self._providers[node.name]
 
-    def node_cfg(self, node: Node) -> DictConfig:
+    def _node_cfg(self, node: Node) -> DictConfig:
         """The run's config with the node's replacements (the base config itself when none)."""
         if not node.replace:
             return self.ctx.cfg
@@ -120,12 +125,15 @@ class Executor:
                 OmegaConf.update(cfg, dotted, value, merge=False)
         return cfg
 
+    def _active(self) -> list[Node]:
+        """The nodes that run: every node, except optional ones that no node reads."""
+        return [n for n in self.graph.nodes if not (n.optional and self._readers[n.name] == 0)]
+
     def resolve(self) -> dict[str, NodeRun]:
-        """Every node's config, declaration, key and entry folders, computing nothing."""
+        """Every running node's config, declaration, key and entry folders, computing nothing."""
         runs: dict[str, NodeRun] = {}
-        for node in self.graph.nodes:
-            cfg = self.node_cfg(node)
-            stage = declaration(node.module, cfg)
+        for node in self._active():
+            cfg, stage = self._cfgs[node.name], self._stages[node.name]
             upstream = {need: runs[provider].key for need, provider in self._upstream(node).items()}
             key = stage_key(stage, cfg, upstream)
             entries = [self.cache.entry_dir(stage.name, key, o.entry) for o in self.objects]
@@ -136,7 +144,7 @@ class Executor:
         """Compute every missing entry of every node, in graph order; returns the node runs."""
         show = self.ctx.progress if progress is None else progress
         self.runs = self.resolve()
-        for node in self.graph.nodes:
+        for node in self._active():
             self._run_node(self.runs[node.name], show)
             for provider in self._upstream(node).values():
                 self._release_if_done(provider)

@@ -1,8 +1,9 @@
 """The experiment's stage graph, declared once.
 
-render_observations -> novel_views (per level) -> sample -> decode -> align_score, and the
-prior's branch: the same three stages again with the baseline method (`summary.baseline`),
-whose metrics the summary prints beside the method's as `prior_*`.
+render_observations -> novel_views (per level) -> [observations] -> sample -> decode ->
+align_score, and the prior's branch: the same three stages again with the baseline method
+(`summary.baseline`), whose metrics the summary prints beside the method's as `prior_*`.
+The observations node runs only when a method scores the observations.
 """
 from __future__ import annotations
 
@@ -10,9 +11,9 @@ from omegaconf import DictConfig, OmegaConf
 
 from pipeline.config import CONF_DIR
 from pipeline.executor import Graph, Node
-from stages import align_score, decode, novel_views, render_observations, sample
+from stages import align_score, decode, novel_views, observe, render_observations, sample
 
-RENDER, NOVEL = "render_observations", "novel_views"
+RENDER, NOVEL, OBSERVATIONS = "render_observations", "novel_views", "observations"
 METHOD_PREFIX, BASELINE_PREFIX = "", "prior_"
 
 
@@ -33,8 +34,9 @@ def branch(prefix: str, suffix: str, method: DictConfig | None = None) -> list[N
 
 
 def observation_nodes() -> list[Node]:
-    """What every branch reads: the rendered views and the level's novel views."""
-    return [Node(RENDER, render_observations), Node(NOVEL, novel_views)]
+    """What the branches read: the rendered views, the level's novel views and (only when a
+    method scores them) the observations counted on the likelihood's grid."""
+    return [Node(RENDER, render_observations), Node(NOVEL, novel_views), Node(OBSERVATIONS, observe, optional=True)]
 
 
 def observation_graph() -> Graph:

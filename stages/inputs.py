@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -24,6 +25,9 @@ class ObjectInputs:
     cameras: list[Camera]
     rays: RaySet | None
     noise: torch.Tensor
+    observations: Any = None
+    """The rays counted on the likelihood's grid (a RayObservations from the observations
+    stage), when the method scores them; counted from ``rays`` when missing."""
 
 
 def level_rays(cfg: DictConfig, object_id: str, views, seed: int) -> RaySet:
@@ -37,14 +41,16 @@ def level_rays(cfg: DictConfig, object_id: str, views, seed: int) -> RaySet:
                       r.pixel_stride, seed, background=True)
 
 
-def object_inputs(cfg: DictConfig, object_id: str, views, backbone, num_views: int, with_rays: bool) -> ObjectInputs:
-    """Inputs of one object: its first ``num_views`` views, rays if asked, noise from its own seed."""
+def object_inputs(cfg: DictConfig, object_id: str, views, backbone, num_views: int, with_rays: bool,
+                  observations: Any = None) -> ObjectInputs:
+    """Inputs of one object: its first ``num_views`` views, rays if asked, its counted
+    observations if given, noise from its own seed."""
     seed = noise_seed(cfg.seed, object_id)
     keep = list(range(num_views))
     return ObjectInputs(rgb=views.rgb[keep], mask=views.mask[keep], depth=views.depth[keep],
                         cameras=[views.cameras[i] for i in keep],
                         rays=level_rays(cfg, object_id, views, seed) if with_rays else None,
-                        noise=object_noise(backbone, seed))
+                        noise=object_noise(backbone, seed), observations=observations)
 
 
 def object_noise(backbone, seed: int) -> torch.Tensor:

@@ -35,7 +35,8 @@ def stage(cfg: DictConfig) -> Stage:
     """The declaration under the configured method."""
     method = instantiate(cfg.method)
     reads = BASE_READS + (("sampler.steps",) if method.uses_steps() else ()) + method.reads(cfg)
-    return Stage(name="sample", version=1, reads=reads, needs=("render_observations",),
+    needs = ("render_observations", "observations") if method.uses_likelihood else ("render_observations",)
+    return Stage(name="sample", version=1, reads=reads, needs=needs,
                  writes=("latent.npy", "trace.json", "views_used.json"), batch="backbone.batch_size",
                  doc="Shape latents of the configured method (ours, a baseline, or the prior's branch).")
 
@@ -44,8 +45,9 @@ def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
     """Sample the batch; a non-finite latent is an error (nothing of the batch is cached)."""
     cfg, backbone = ctx.cfg, ctx.backbone
     method = instantiate(cfg.method)
-    inputs = [object_inputs(cfg, spec.object_id, views, backbone, method.num_views(cfg), method.uses_rays)
-              for spec, views in zip(objects, upstream["render_observations"])]
+    counted = upstream.get("observations", [None] * len(objects))
+    inputs = [object_inputs(cfg, spec.object_id, views, backbone, method.num_views(cfg), method.uses_rays, obs)
+              for spec, views, obs in zip(objects, upstream["render_observations"], counted)]
     latents, traces = method.sample(backbone, inputs, cfg, ctx.progress)
     latents = latents.numpy()
     bad = [spec.object_id for spec, z in zip(objects, latents) if not np.isfinite(z).all()]

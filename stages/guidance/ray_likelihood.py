@@ -38,6 +38,8 @@ ArrayLike = np.ndarray | torch.Tensor
 
 REDUCTIONS = ("sum", "mean", "per_ray")
 TERMS = ("both", "occupancy", "free")
+DENSE_FRACTION = 0.1
+"""Above this fraction of active voxels, batched observations also keep dense count grids."""
 TIE_TOL = 1e-9
 """Ray-parameter tolerance of the traversal (t runs over [0, 1] along a surface segment,
 over world length along a background ray): plane crossings closer than this are one
@@ -442,6 +444,9 @@ class BatchedRayObservations:
     Entry e says: batch element batch_index[e] has hit_counts hits[e] and free counts
     free[e] at flat voxel voxel_index[e]. Per-element normalisers (total hits, total
     free, rays + background rays) are kept as (B,) float tensors for the reductions.
+    When more than DENSE_FRACTION of the grid is active, the counts are also kept dense,
+    (B, R^3): the energy is then computed with elementwise operations over the whole grid,
+    several times faster than a gather and scatter of most of it, with the same gradient.
     """
 
     batch_index: torch.Tensor
@@ -452,6 +457,8 @@ class BatchedRayObservations:
     total_free: torch.Tensor
     total_rays: torch.Tensor
     resolution: int
+    dense_hits: torch.Tensor | None = None
+    dense_free: torch.Tensor | None = None
 
     @property
     def batch_size(self) -> int:
@@ -475,10 +482,16 @@ class BatchedRayObservations:
         def per_element(values: list[float]) -> torch.Tensor:
             return torch.tensor(values, dtype=torch.float32, device=device)
 
+        dense = batch.numel() > DENSE_FRACTION * len(observations) * resolutions[0] ** 3
+
+        def grid(field: str) -> torch.Tensor | None:
+            return torch.stack([getattr(o, field).reshape(-1).to(device) for o in observations]) if dense else None
+
         return cls(batch, stacked("active_index"), stacked("active_hits"), stacked("active_free"),
                    per_element([o.total_hits for o in observations]),
                    per_element([o.total_free for o in observations]),
-                   per_element([o.num_rays + o.num_background for o in observations]), resolutions[0])
+                   per_element([o.num_rays + o.num_background for o in observations]), resolutions[0],
+                   grid("hit_counts"), grid("free_counts"))
 
     def to(self, device: torch.device | str) -> "BatchedRayObservations":
         """A copy with all tensors on device."""
@@ -542,11 +555,15 @@ def ray_nll_terms(logits: torch.Tensor, obs: Observations, reduction: str = "sum
         if obs.batch_size != logits.shape[0]:
             raise ValueError(f"batched observations have B={obs.batch_size} "
                              f"but logits have B={logits.shape[0]}")
-        batch, voxel = obs.batch_index.to(logits.device), obs.voxel_index.to(logits.device)
-        values = flat[batch, voxel]
-        zeros = logits.new_zeros(logits.shape[0])
-        occupancy = -zeros.index_add(0, batch, obs.hits.to(logits) * F.logsigmoid(values))
-        free_term = -zeros.index_add(0, batch, obs.free.to(logits) * F.logsigmoid(-values))
+        if obs.dense_hits is not None:
+            occupancy = -(obs.dense_hits.to(logits) * F.logsigmoid(flat)).sum(dim=1)
+            free_term = -(obs.dense_free.to(logits) * F.logsigmoid(-flat)).sum(dim=1)
+        else:
+            batch, voxel = obs.batch_index.to(logits.device), obs.voxel_index.to(logits.device)
+            values = flat[batch, voxel]
+            zeros = logits.new_zeros(logits.shape[0])
+            occupancy = -zeros.index_add(0, batch, obs.hits.to(logits) * F.logsigmoid(values))
+            free_term = -zeros.index_add(0, batch, obs.free.to(logits) * F.logsigmoid(-values))
     return {"occupancy": occupancy / occ_div, "free": free_term / free_div}
 
 

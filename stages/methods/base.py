@@ -27,12 +27,15 @@ class Method(ABC):
     """What the sampling stage asks of a method.
 
     Class attributes: ``multiview`` (conditions on every view of the level, else view 0 only),
-    ``uses_rays`` (reads the observed rays, so it depends on the level and on user files).
+    ``uses_rays`` (reads the observed rays, so it depends on the level and on user files),
+    ``uses_likelihood`` (scores them with the guidance likelihood: the sampling stage then
+    needs the observations stage's counts).
     """
 
     name: str
     multiview: ClassVar[bool] = False
     uses_rays: ClassVar[bool] = False
+    uses_likelihood: ClassVar[bool] = False
 
     def reads(self, cfg: DictConfig) -> tuple[str, ...]:
         """Config keys, beyond the sampling stage's own, that change this method's samples."""

@@ -42,9 +42,10 @@ def likelihood_rays(r: RaySet) -> Rays:
 
 
 def observe(likelihood, objects: list[ObjectInputs], backbone: Backbone) -> BatchedRayObservations:
-    """Each object's rays counted once on the likelihood's grid, batched for one gather a step;
-    an object none of whose rays reach the grid is refused."""
-    obs = [likelihood.observe(likelihood_rays(o.rays), backbone.grid_resolution) for o in objects]
+    """Each object's rays on the likelihood's grid (the observations stage's counts, or counted
+    here), batched for the energy of a step; an object none of whose rays reach the grid is refused."""
+    obs = [o.observations if o.observations is not None
+           else likelihood.observe(likelihood_rays(o.rays), backbone.grid_resolution) for o in objects]
     empty = [i for i, o in enumerate(obs) if o.is_empty]
     if empty:
         raise ValueError(f"objects {empty} of the batch have no observed ray inside the grid")
@@ -62,6 +63,7 @@ class Guided:
     """Mixin: the method's velocity corrected by ray-likelihood guidance (put it first in the bases)."""
 
     uses_rays: ClassVar[bool] = True
+    uses_likelihood: ClassVar[bool] = True
 
     def reads(self, cfg: DictConfig) -> tuple[str, ...]:
         """The unguided method's reads and every guidance setting."""

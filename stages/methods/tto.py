@@ -29,6 +29,7 @@ class TTO(Prior):
     steps: int = 300
     lr: float = 0.02
     uses_rays: ClassVar[bool] = True
+    uses_likelihood: ClassVar[bool] = True
 
     def __post_init__(self) -> None:
         """Refuse a step count or learning rate that cannot optimise."""

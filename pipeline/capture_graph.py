@@ -1,0 +1,72 @@
+"""The capture graph, declared once: RGB-D captures through the generic executor.
+
+capture_observations (frame estimate, conditioning view) -> [sample_round<k> -> decode_round<k>
+-> capture_refine<k+1>] x captures.refine_rounds -> sample -> decode -> capture_result, and the
+prior's branch (`summary.prior_baseline`): sample, decode and capture_result again with the
+baseline method on the same final views, i.e. placed by the same frame estimate. The sampling
+and decoding stages are the experiment's own, reading the capture views where they read the
+rendered views (and each views node's rays counted once by the observations stage, when a
+guided method reads them); every node samples from one view (`observability.num_views` = 1).
+"""
+from __future__ import annotations
+
+from typing import Any
+
+from omegaconf import DictConfig
+
+from pipeline.executor import Graph, Node
+from pipeline.graph import BASELINE_PREFIX, METHOD_PREFIX, method_config
+from stages import capture_observations, capture_result, decode, observe, sample
+
+OBSERVE, RESULT = "capture_observations", "capture_result"
+VIEWS_NEED, COUNTS_NEED = "render_observations", "observations"
+SINGLE_VIEW = {"observability.num_views": 1}
+
+
+def views_nodes(name: str, module, upstream: dict[str, str], replace: dict[str, Any]) -> list[Node]:
+    """A node making views, and the node counting their rays on the likelihood's grid (run only
+    when a guided method reads it)."""
+    return [Node(name, module, upstream, replace=replace),
+            Node(f"{COUNTS_NEED}_{name}", observe, {VIEWS_NEED: name}, replace=SINGLE_VIEW, optional=True)]
+
+
+def shape_nodes(suffix: str, views: str, replace: dict[str, Any], branch: str | None) -> list[Node]:
+    """Sample and decode nodes conditioned on the views of node ``views``."""
+    return [Node(f"sample{suffix}", sample, {VIEWS_NEED: views, COUNTS_NEED: f"{COUNTS_NEED}_{views}"},
+                 replace=replace, branch=branch),
+            Node(f"decode{suffix}", decode, {"sample": f"sample{suffix}", VIEWS_NEED: views}, replace=replace,
+                 branch=branch)]
+
+
+def refinement(round_index: int, views: str) -> list[Node]:
+    """One round: a shape in the frame of ``views``, then the frame re-fitted to it."""
+    suffix = f"_round{round_index}"
+    return [*shape_nodes(suffix, views, SINGLE_VIEW, None),
+            *views_nodes(f"capture_refine{round_index + 1}", capture_observations,
+                         {"decode": f"decode{suffix}", VIEWS_NEED: views},
+                         {**SINGLE_VIEW, capture_observations.REFINE_ROUND: round_index + 1})]
+
+
+def result_branch(prefix: str, suffix: str, views: str, method: DictConfig | None = None) -> list[Node]:
+    """Sample, decode and capture_result nodes of one branch (``method`` replaces the configured one)."""
+    replace = {**SINGLE_VIEW, **({"method": method} if method is not None else {})}
+    return [*shape_nodes(suffix, views, replace, prefix),
+            Node(f"{RESULT}{suffix}", capture_result, {"decode": f"decode{suffix}", VIEWS_NEED: views},
+                 replace=replace, branch=prefix)]
+
+
+def capture_graph(cfg: DictConfig) -> Graph:
+    """The nodes a capture dataset runs and the nodes holding each branch's per-capture metrics."""
+    rounds = int(cfg.captures.refine_rounds)
+    if rounds < 0:
+        raise ValueError(f"captures.refine_rounds={rounds}: must be >= 0")
+    nodes, views = views_nodes(OBSERVE, capture_observations, {}, SINGLE_VIEW), OBSERVE
+    for k in range(rounds):
+        nodes += refinement(k, views)
+        views = f"capture_refine{k + 1}"
+    results = {METHOD_PREFIX: RESULT}
+    if cfg.summary.prior_baseline:
+        nodes += result_branch(BASELINE_PREFIX, "_prior", views, method_config(cfg.summary.baseline))
+        results[BASELINE_PREFIX] = f"{RESULT}_prior"
+    nodes += result_branch(METHOD_PREFIX, "", views)
+    return Graph(tuple(nodes), results)

@@ -1,0 +1,198 @@
+"""The object's frame in a capture: the similarity from the canonical cube to the camera frame.
+
+`ObjectFrame.object_to_camera` maps canonical points (the cube [-0.5, 0.5]^3, z up) to the
+capture's camera frame (OpenCV axes, metres): p_cam = s R p_can + t. It is estimated from the
+measured points, never asked for:
+
+- rotation: canonical z is gravity `up` (camera.json's, else the default camera y axis up,
+  [0, -1, 0] in OpenCV camera axes); canonical x is the horizontal direction from the object's
+  centre towards the camera, so the capture camera sits at azimuth 0 of an orbit around the
+  object, as the backbone's training cameras do (any azimuth is as good: yaw is arbitrary);
+- translation and scale: the canonical object is its bounding box (in those axes) centred at
+  the origin with its largest side `extent` (the backbone's training normalisation), so t is
+  the box's centre and s its largest side / extent.
+
+The box of the initial estimate (`initial_frame`) is the measured points' box, trimmed by the
+`trim` quantile on each side, with the unseen depth filled in: one view sees only the front, so
+the extent along canonical x (towards the camera) is taken as the larger of the seen one and the
+lateral (y) extent, measured back from the front. `refined_frame` replaces that guess by a
+reconstruction: the box of the measured points and of the occupied voxels of a shape decoded in
+the previous frame (the alternation of guided sampling and similarity fit of the capture graph).
+Each box is re-fitted once after the rotation follows the new centre.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from stages.rendering.cameras import Camera
+
+DEFAULT_UP = (0.0, -1.0, 0.0)
+"""Gravity up in OpenCV camera axes when a capture gives none: the camera's y axis up (held level)."""
+UP_FROM_CAPTURE = "camera.json"
+UP_DEFAULT_NOTE = "default: camera y axis up ([0, -1, 0] in OpenCV camera axes); camera.json has no \"up\""
+
+
+@dataclass(frozen=True)
+class FrameSettings:
+    """How the frame is estimated.
+
+    Fields:
+        extent: the canonical object's largest side (the backbone's training normalisation, 0.9).
+        default_up: gravity up in camera axes when the capture has none.
+        trim: quantile trimmed off each side of the measured points' box (stray points).
+    """
+
+    extent: float = 0.9
+    default_up: tuple[float, float, float] = DEFAULT_UP
+    trim: float = 0.005
+
+    def __post_init__(self) -> None:
+        """Refuse settings that leave no frame."""
+        if not 0 < self.extent <= 1 or not 0 <= self.trim < 0.5:
+            raise ValueError(f"frame: extent must be in (0, 1] and trim in [0, 0.5), got {self.extent}, {self.trim}")
+        if np.linalg.norm(self.default_up) < 1e-9:
+            raise ValueError("frame.default_up must not be zero")
+
+
+@dataclass(frozen=True)
+class ObjectFrame:
+    """A similarity from the canonical cube to the camera frame, and where its up came from.
+
+    Fields:
+        object_to_camera: (4, 4) p_cam = s R p_can + t.
+        up: (3,) unit gravity up in camera axes (R's third column).
+        up_source: "camera.json", or the note saying the default was used.
+    """
+
+    object_to_camera: np.ndarray
+    up: np.ndarray
+    up_source: str
+
+    @property
+    def scale(self) -> float:
+        """s: metres per canonical unit."""
+        return float(np.cbrt(np.linalg.det(self.object_to_camera[:3, :3])))
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """R: canonical axes as columns in camera axes."""
+        return self.object_to_camera[:3, :3] / self.scale
+
+    @property
+    def translation(self) -> np.ndarray:
+        """t: the canonical origin (the object's box centre) in the camera frame."""
+        return self.object_to_camera[:3, 3].copy()
+
+    def to_camera(self, points: np.ndarray) -> np.ndarray:
+        """Canonical points (N, 3) in the camera frame."""
+        return points @ self.object_to_camera[:3, :3].T + self.object_to_camera[:3, 3]
+
+    def to_canonical(self, points: np.ndarray) -> np.ndarray:
+        """Camera-frame points (N, 3) in the canonical frame."""
+        return (points - self.object_to_camera[:3, 3]) @ self.rotation / self.scale
+
+    def capture_camera(self, K: np.ndarray, width: int, height: int) -> Camera:
+        """The capture's camera in the canonical frame: the same image of the scaled scene."""
+        pose = np.eye(4)
+        pose[:3, :3] = self.rotation.T
+        pose[:3, 3] = self.to_canonical(np.zeros((1, 3)))[0]
+        return Camera(np.asarray(K, np.float64).copy(), pose, width, height)
+
+    def to_dict(self) -> dict:
+        """JSON-ready form."""
+        return {"object_to_camera": self.object_to_camera.tolist(), "scale": self.scale, "up": self.up.tolist(),
+                "up_source": self.up_source}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "ObjectFrame":
+        """Inverse of `to_dict`."""
+        return cls(np.asarray(data["object_to_camera"], np.float64), np.asarray(data["up"], np.float64),
+                   str(data["up_source"]))
+
+
+def resolve_up(up: np.ndarray | None, settings: FrameSettings) -> tuple[np.ndarray, str]:
+    """The capture's unit up and "camera.json", or the default and a note saying so."""
+    if up is not None:
+        return np.asarray(up, np.float64) / np.linalg.norm(up), UP_FROM_CAPTURE
+    default = np.asarray(settings.default_up, np.float64)
+    return default / np.linalg.norm(default), UP_DEFAULT_NOTE
+
+
+def gravity_rotation(up: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """R (columns: canonical x, y, z in camera axes): z = up, x = the horizontal direction from
+    ``centre`` (camera frame) towards the camera; when the camera looks straight along up, x is
+    the camera's own y axis made horizontal (then its x axis)."""
+    z = up / np.linalg.norm(up)
+    for toward in (-centre, np.array([0.0, 1.0, 0.0]), np.array([1.0, 0.0, 0.0])):
+        x = toward - (toward @ z) * z
+        if np.linalg.norm(x) > 1e-6 * max(1.0, float(np.linalg.norm(toward))):
+            break
+    x = x / np.linalg.norm(x)
+    return np.stack([x, np.cross(z, x), z], axis=1)
+
+
+def _similarity(rotation: np.ndarray, lo: np.ndarray, hi: np.ndarray, extent: float) -> np.ndarray:
+    """The similarity whose canonical cube holds the box [lo, hi] (rotated axes, metres) centred,
+    its largest side ``extent``."""
+    T = np.eye(4)
+    T[:3, :3] = rotation * (float(np.max(hi - lo)) / extent)
+    T[:3, 3] = rotation @ ((lo + hi) / 2)
+    return T
+
+
+def _trimmed_box(points: np.ndarray, trim: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per-axis quantiles ``trim`` and 1 - ``trim`` of (N, 3) points."""
+    return np.quantile(points, trim, axis=0), np.quantile(points, 1 - trim, axis=0)
+
+
+def _front_filled_box(local: np.ndarray, trim: float) -> tuple[np.ndarray, np.ndarray]:
+    """The trimmed box of one view's points with the unseen depth along x (towards the camera)
+    taken as the larger of the seen x extent and the lateral y extent, back from the front."""
+    lo, hi = _trimmed_box(local, trim)
+    depth = max(hi[0] - lo[0], hi[1] - lo[1])
+    lo[0] = hi[0] - depth
+    return lo, hi
+
+
+def _fitted(points: np.ndarray, up: np.ndarray, centre: np.ndarray, box, extent: float) -> np.ndarray:
+    """The similarity of ``box`` (a function of rotated points) fitted twice: the rotation of
+    ``centre``, then the rotation of the first fit's centre."""
+    for _ in range(2):
+        rotation = gravity_rotation(up, centre)
+        lo, hi = box(points @ rotation)
+        T = _similarity(rotation, lo, hi, extent)
+        centre = T[:3, 3]
+    return T
+
+
+def initial_frame(points: np.ndarray, up: np.ndarray | None, settings: FrameSettings = FrameSettings()) -> ObjectFrame:
+    """The frame of one view's measured camera-frame points (N, 3) (module docstring)."""
+    if len(points) < 4 or not np.isfinite(points).all():
+        raise ValueError(f"a frame needs at least 4 finite measured points, got {len(points)}")
+    unit_up, source = resolve_up(up, settings)
+    T = _fitted(points, unit_up, np.median(points, axis=0), lambda q: _front_filled_box(q, settings.trim),
+                settings.extent)
+    return ObjectFrame(T, unit_up, source)
+
+
+def refined_frame(frame: ObjectFrame, points: np.ndarray, occupied: np.ndarray, voxel: float,
+                  settings: FrameSettings = FrameSettings()) -> ObjectFrame:
+    """The frame of the measured points (N, 3, camera frame) together with a reconstruction's
+    occupied voxel centres (M, 3, canonical in ``frame``, voxels of side ``voxel``): their joint
+    box (the measured points trimmed, the voxels grown by half a side); ``frame`` when nothing is
+    occupied."""
+    if len(occupied) == 0:
+        return frame
+    shape = frame.to_camera(occupied)
+    half = 0.5 * voxel * frame.scale
+
+    def box(local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The joint box of the rotated measured points and voxels."""
+        lo, hi = _trimmed_box(local[: len(points)], settings.trim)
+        voxels = local[len(points):]
+        return np.minimum(lo, voxels.min(axis=0) - half), np.maximum(hi, voxels.max(axis=0) + half)
+
+    T = _fitted(np.concatenate([points, shape]), frame.up, frame.translation, box, settings.extent)
+    return ObjectFrame(T, frame.up, frame.up_source)
