@@ -106,6 +106,7 @@ class Executor:
         self.graph, self.ctx, self.objects, self.cache = graph, ctx, list(objects), cache
         self.runs: dict[str, NodeRun] = {}
         self._loaded: dict[str, dict[str, Any]] = {}
+        self._pending: dict[str, int] = {}
         self._cfgs = {node.name: self._node_cfg(node) for node in graph.nodes}
         self._stages = {node.name: declaration(node.module, self._cfgs[node.name]) for node in graph.nodes}
         self._providers = {node.name: {need: node.upstream.get(need, need) for need in self._stages[node.name].needs}
@@ -144,6 +145,7 @@ class Executor:
         """Compute every missing entry of every node, in graph order; returns the node runs."""
         show = self.ctx.progress if progress is None else progress
         self.runs = self.resolve()
+        self._pending = dict(self._readers)
         for node in self._active():
             self._run_node(self.runs[node.name], show)
             for provider in self._upstream(node).values():
@@ -191,8 +193,8 @@ class Executor:
         return [self.artifact(node_name, i) for i in range(len(self.objects))]
 
     def _release_if_done(self, node_name: str) -> None:
-        self._readers[node_name] -= 1
-        if self._readers[node_name] <= 0 and node_name not in self.graph.results.values():
+        self._pending[node_name] -= 1
+        if self._pending[node_name] <= 0 and node_name not in self.graph.results.values():
             self._loaded.pop(node_name, None)
 
     def rows(self, prefix: str = "") -> list[dict]:

@@ -104,6 +104,7 @@ def test_artifacts_of_a_node_are_released_once_its_readers_ran(tmp_path):
     assert "count" not in ex._loaded
     ex.rows()
     assert set(ex._loaded) == {"double"}
+    assert ex.resolve().keys() == ex.runs.keys()
 
 
 def test_a_graph_refuses_unknown_or_later_providers():
@@ -111,3 +112,13 @@ def test_a_graph_refuses_unknown_or_later_providers():
         Graph((Node("double", DOUBLE, {"count": "count"}), Node("count", COUNT)))
     with pytest.raises(ValueError, match="duplicate node"):
         Graph((Node("count", COUNT), Node("count", COUNT)))
+
+
+def test_an_optional_node_runs_only_when_a_later_node_reads_it(tmp_path):
+    unread = Graph((Node("count", COUNT, optional=True), Node("other", COUNT, replace={"scale": 3})))
+    ex = _executor(tmp_path, unread)
+    ex.run()
+    assert set(ex.runs) == {"other"} and set(ex.resolve()) == {"other"}
+    read = _executor(tmp_path, Graph((Node("count", COUNT, optional=True), Node("double", DOUBLE))))
+    read.run()
+    assert set(read.runs) == {"count", "double"} and set(read.resolve()) == {"count", "double"}
