@@ -37,12 +37,20 @@ from stages.methods.ours import guidance_settings, likelihood_of, likelihood_ray
 from stages.metrics.scoring import score_object
 
 
+def _sync() -> None:
+    """Wait for queued GPU work (timings on a CUDA device); nothing on a CPU."""
+    if torch.cuda.is_available():
+        torch.cuda.synchronize()
+
+
 def _median_time(fn, repeats: int) -> float:
     fn()
     times = []
     for _ in range(repeats):
+        _sync()
         start = time.perf_counter()
         fn()
+        _sync()
         times.append(time.perf_counter() - start)
     return statistics.median(times)
 
@@ -59,8 +67,8 @@ def step_costs(experiment: Experiment, inputs, batch: int, repeats: int) -> dict
     energy = ray_energy(bb.decode_logits, obs, cfg.guidance.lambda_f, cfg.guidance.reduction, cfg.guidance.terms,
                         likelihood.grid_logits)
     guided = guided_velocity(base, energy, guidance_settings(cfg.guidance), GuidanceTrace())
-    x = {"shape": torch.stack([o.noise for o in objs])}
-    t = torch.tensor([0.3])
+    x = {"shape": torch.stack([o.noise for o in objs]).to(bb.device)}
+    t = torch.tensor([0.3], device=bb.device)
 
     def unguided_step():
         with torch.no_grad():
@@ -150,7 +158,8 @@ def batching_bound(step: dict, peak: float) -> dict:
 
 
 def ray_build(experiment: Experiment, inputs) -> dict:
-    """Building the configured likelihood's observations of one object (the level's views)."""
+    """Building the configured likelihood's observations of one object (the level's views): the
+    observations stage's work, done once per object and level."""
     likelihood, resolution = likelihood_of(experiment.cfg.guidance), experiment.context.backbone.grid_resolution
     rays = likelihood_rays(inputs[0].rays)
     seconds = _median_time(lambda: likelihood.observe(rays, resolution), 3)
@@ -234,6 +243,10 @@ def main(cfg: DictConfig) -> None:
     subset = experiment.objects[: cfg.bench.objects]
     inputs = [object_inputs(cfg, o.object_id, ex.artifact(RENDER, i), bb, cfg.observability.num_views, True)
               for i, o in enumerate(subset)]
+    result_rays = ray_build(experiment, inputs)
+    likelihood = likelihood_of(cfg.guidance)
+    for inp in inputs:
+        inp.observations = likelihood.observe(likelihood_rays(inp.rays), bb.grid_resolution)
     result = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
                          f"{cfg.threads} threads", "step": {}}
     for b in cfg.bench.batches:
@@ -243,7 +256,7 @@ def main(cfg: DictConfig) -> None:
     one = result["step"][str(min(cfg.bench.batches))]
     result["batching_gain"] = (big["guided_s"] / max(cfg.bench.batches)) / one["guided_s"]
     result["batching_bound"] = batching_bound(result["step"], matmul_peak_gflop_per_s())
-    result["rays"] = ray_build(experiment, inputs)
+    result["rays"] = result_rays
     result["score"] = score_cost(experiment, inputs)
     result["methods"] = method_costs(experiment, inputs, cfg.bench.method_steps, list(cfg.bench.methods))
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

@@ -1,9 +1,10 @@
 """Stage "capture observations": an RGB-D capture made into the views the sampling stage reads.
 
-The capture (camera frame, metres) gets an estimated object frame (stages.capture.frame) and
-its photo becomes one conditioning view in the canonical frame (stages.capture.view): the same
-artifact type as "render observations" (RGB, mask, depth and camera of each view), so the
-sampling and decoding stages run on it unchanged. Its depth is the virtual view's splatted
+The capture (camera frame, metres) gets an object frame estimated from its measured points and
+the rest of its silhouette (stages.capture.frame), and its photo becomes one conditioning view
+in the canonical frame (stages.capture.view): the same artifact type as "render observations"
+(RGB, mask, depth and camera of each view), so the sampling and decoding stages run on it
+unchanged. Its depth is the virtual view's splatted
 measurement, NaN where unknown (no background ray, no point: stages.observations.from_views
 counts neither).
 
@@ -23,7 +24,7 @@ from omegaconf import DictConfig, OmegaConf
 from PIL import Image
 
 from pipeline.stage import Stage
-from stages.capture.frame import FrameSettings, ObjectFrame, initial_frame, refined_frame
+from stages.capture.frame import FrameSettings, ObjectFrame, initial_frame, refined_frame, silhouette_points
 from stages.capture.io import Capture, capture_points
 from stages.capture.view import ConditioningView, ViewSettings, conditioning_view
 from stages.datasets.meshing import voxel_centers
@@ -83,10 +84,11 @@ def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
     for k, (spec, out) in enumerate(zip(objects, out_dirs)):
         capture: Capture = spec.load()
         points, _ = capture_points(capture)
+        extent = np.concatenate([points, silhouette_points(capture.depth, capture.mask, capture.K)])
         if refine_round(cfg) == 0:
-            frame = initial_frame(points, capture.up, frame_settings(cfg))
+            frame = initial_frame(extent, capture.up, frame_settings(cfg))
         else:
-            frame = refit(upstream["render_observations"][k].frame, points, upstream["decode"][k].logits,
+            frame = refit(upstream["render_observations"][k].frame, extent, upstream["decode"][k].logits,
                           float(cfg.decode.threshold), frame_settings(cfg))
         view = conditioning_view(capture.rgb, capture.mask, points, capture.K, frame, view_settings(cfg))
         write_entry(out, view, frame, capture_info(capture, len(points)))
@@ -95,8 +97,7 @@ def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
 def refit(frame: ObjectFrame, points: np.ndarray, logits: np.ndarray, threshold: float,
           settings: FrameSettings) -> ObjectFrame:
     """The frame re-fitted to measured points and the occupied voxels of logits decoded in ``frame``."""
-    occupied = voxel_centers(logits.shape[0])[logits > threshold]
-    return refined_frame(frame, points, occupied, 1.0 / logits.shape[0], settings)
+    return refined_frame(frame, points, voxel_centers(logits.shape[0])[logits > threshold], settings)
 
 
 def capture_info(capture: Capture, measured_points: int) -> dict:

@@ -12,10 +12,13 @@ measured points, never asked for:
   the origin with its largest side `extent` (the backbone's training normalisation), so t is
   the box's centre and s its largest side / extent.
 
-The box of the initial estimate (`initial_frame`) is the measured points' box, trimmed by the
-`trim` quantile on each side, with the unseen depth filled in: one view sees only the front, so
-the extent along canonical x (towards the camera) is taken as the larger of the seen one and the
-lateral (y) extent, measured back from the front. `refined_frame` replaces that guess by a
+The box of the initial estimate (`initial_frame`) is the box of the object's points, trimmed by
+the `trim` quantile on each side, with the unseen depth filled in: one view sees only the front,
+so the extent along canonical x (towards the camera) is taken as the larger of the seen one and
+the lateral (y) extent, measured back from the front. The object's points are the measured ones
+and, for the mask pixels without a reading (grazing surfaces, dropouts: often the underside),
+`silhouette_points`: the pixel's ray at the depth of the nearest measured pixel, so the box
+spans the whole silhouette. `refined_frame` replaces that guess by a
 reconstruction: the box of the measured points and of the occupied voxels of a shape decoded in
 the previous frame (the alternation of guided sampling and similarity fit of the capture graph).
 Each box is re-fitted once after the rotation follows the new centre.
@@ -25,8 +28,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import ndimage
 
-from stages.rendering.cameras import Camera
+from stages.rendering.cameras import Camera, backproject
 
 DEFAULT_UP = (0.0, -1.0, 0.0)
 """Gravity up in OpenCV camera axes when a capture gives none: the camera's y axis up (held level)."""
@@ -120,6 +124,18 @@ def resolve_up(up: np.ndarray | None, settings: FrameSettings) -> tuple[np.ndarr
     return default / np.linalg.norm(default), UP_DEFAULT_NOTE
 
 
+def silhouette_points(depth: np.ndarray, mask: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Camera-frame points (M, 3) of the mask pixels without a depth reading, each on its ray at
+    the depth of the nearest (in the image) measured mask pixel; none when nothing is measured."""
+    measured = mask & (depth > 0)
+    missing = mask & ~measured
+    if not measured.any() or not missing.any():
+        return np.zeros((0, 3))
+    _, (rows, cols) = ndimage.distance_transform_edt(~measured, return_indices=True)
+    filled = np.where(missing, depth[rows, cols], 0.0)
+    return backproject(filled, Camera(np.asarray(K, np.float64), np.eye(4), depth.shape[1], depth.shape[0]))[0]
+
+
 def gravity_rotation(up: np.ndarray, centre: np.ndarray) -> np.ndarray:
     """R (columns: canonical x, y, z in camera axes): z = up, x = the horizontal direction from
     ``centre`` (camera frame) towards the camera; when the camera looks straight along up, x is
@@ -177,22 +193,21 @@ def initial_frame(points: np.ndarray, up: np.ndarray | None, settings: FrameSett
     return ObjectFrame(T, unit_up, source)
 
 
-def refined_frame(frame: ObjectFrame, points: np.ndarray, occupied: np.ndarray, voxel: float,
+def refined_frame(frame: ObjectFrame, points: np.ndarray, occupied: np.ndarray,
                   settings: FrameSettings = FrameSettings()) -> ObjectFrame:
-    """The frame of the measured points (N, 3, camera frame) together with a reconstruction's
-    occupied voxel centres (M, 3, canonical in ``frame``, voxels of side ``voxel``): their joint
-    box (the measured points trimmed, the voxels grown by half a side); ``frame`` when nothing is
-    occupied."""
+    """The frame of the object's points (N, 3, camera frame) together with a reconstruction's
+    occupied voxel centres (M, 3, canonical in ``frame``): their joint box, the points trimmed
+    (a voxel the surface passes through has its centre within half a voxel of it, so the
+    centres' box is the surface's, unbiased); ``frame`` when nothing is occupied."""
     if len(occupied) == 0:
         return frame
     shape = frame.to_camera(occupied)
-    half = 0.5 * voxel * frame.scale
 
     def box(local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The joint box of the rotated measured points and voxels."""
+        """The joint box of the rotated points and voxel centres."""
         lo, hi = _trimmed_box(local[: len(points)], settings.trim)
         voxels = local[len(points):]
-        return np.minimum(lo, voxels.min(axis=0) - half), np.maximum(hi, voxels.max(axis=0) + half)
+        return np.minimum(lo, voxels.min(axis=0)), np.maximum(hi, voxels.max(axis=0))
 
     T = _fitted(np.concatenate([points, shape]), frame.up, frame.translation, box, settings.extent)
     return ObjectFrame(T, frame.up, frame.up_source)

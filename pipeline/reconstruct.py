@@ -1,0 +1,98 @@
+"""`python -m pipeline.reconstruct capture=DIR`: one RGB-D capture in, a mesh matching its depth out.
+
+The capture folder (docs/capture.md) runs as the one object of `dataset=captures` through the
+capture graph (pipeline/capture_graph.py) as a job of `python -m pipeline` does: validated
+before any work, cached stages (a second call recomputes nothing), an MLflow run. Then the
+capture_result entry's files are published into `out` (default
+`<paths.outputs>/reconstruct/<capture folder name>/`), all at once by a rename:
+
+    mesh.glb, mesh.ply   the reconstruction in the camera frame (OpenCV axes, metres), coloured from the photo
+    overlay.png          the photo, the reconstruction's silhouette over it, the depth residual heatmap
+    report.json          depth residual, silhouette IoU, coverage, object_to_camera, up and its source,
+                         the method and sampling settings, the input's drop counts
+
+Bad input (a capture the reader refuses, a bad config value) prints one `error:` line naming the
+file or key and exits with code 2, having written nothing.
+"""
+from __future__ import annotations
+
+import os
+import secrets
+import shutil
+import sys
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+from pipeline import config as _config  # noqa: F401  (registers ${repo_root:})
+from pipeline.capture_graph import RESULT, capture_graph
+from stages.atomic import fsync_dir
+from stages.capture_result import WRITES
+
+EXIT_BAD_INPUT = 2
+
+
+def output_folder(cfg: DictConfig, capture_name: str) -> Path:
+    """Where the reconstruction of a capture is published."""
+    return Path(cfg.out) if cfg.out else Path(cfg.paths.outputs) / "reconstruct" / capture_name
+
+
+def publish(entry: Path, out: Path) -> None:
+    """Copy the entry's files into a hidden folder beside ``out``, then rename it into place
+    (a previous ``out`` is moved aside first and removed after)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    token = f"{os.getpid()}-{secrets.token_hex(4)}"
+    staged, aside = out.parent / f".{out.name}.tmp-{token}", out.parent / f".{out.name}.old-{token}"
+    try:
+        staged.mkdir()
+        for name in WRITES:
+            shutil.copy2(entry / name, staged / name)
+        if out.exists():
+            os.rename(out, aside)
+        try:
+            os.rename(staged, out)
+        except OSError:
+            if aside.exists():
+                os.rename(aside, out)
+            raise
+        fsync_dir(out.parent)
+    finally:
+        shutil.rmtree(staged, ignore_errors=True)
+        shutil.rmtree(aside, ignore_errors=True)
+
+
+def reconstruct(cfg: DictConfig) -> Path:
+    """Run (or reuse) the capture's job and publish its result; returns the output folder."""
+    from pipeline.__main__ import run_job
+    from pipeline.experiment import Experiment
+
+    run_job(cfg)
+    experiment = Experiment(cfg, progress=False, graph=capture_graph(cfg))
+    entry = experiment.executor.resolve()[RESULT].entries[0]
+    out = output_folder(cfg, experiment.objects[0].object_id)
+    publish(entry, out)
+    return out
+
+
+def one_line(exc: BaseException) -> str:
+    """An exception's message and notes on one line."""
+    return "; ".join(part.strip() for part in [str(exc), *getattr(exc, "__notes__", [])] if part.strip())
+
+
+@hydra.main(config_path="../conf", config_name="reconstruct", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    """Reconstruct one capture and print where the files are."""
+    if OmegaConf.is_missing(cfg, "capture"):
+        print("error: give the capture folder: python -m pipeline.reconstruct capture=DIR", file=sys.stderr)
+        raise SystemExit(EXIT_BAD_INPUT)
+    try:
+        out = reconstruct(cfg)
+    except (ValueError, FileNotFoundError, RuntimeError) as exc:
+        print(f"error: {one_line(exc)}", file=sys.stderr)
+        raise SystemExit(EXIT_BAD_INPUT) from None
+    print(f"reconstruction written to {out}: {', '.join(WRITES)}")
+
+
+if __name__ == "__main__":
+    main()
