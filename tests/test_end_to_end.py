@@ -47,7 +47,9 @@ def test_rerun_recomputes_nothing_and_prior_is_free(store):
     proc = run_pipeline(["debug=default", "method=prior"], store)
     assert proc.returncode == 0, proc.stderr[-3000:]
     prior = _runs(store, "obsguide").sort_values("start_time").iloc[-1]
-    assert all(prior[c] == 0 for c in computed)
+    logged = [c for c in computed if prior[c] == prior[c]]
+    assert "metrics.computed.sample_prior" in logged and all(prior[c] == 0 for c in logged)
+    assert prior["metrics.computed.observations"] != prior["metrics.computed.observations"], "prior scores no rays"
 
 
 def test_bad_override_fails_before_work(store, tmp_path):

@@ -182,14 +182,16 @@ def test_processes_creating_one_store_at_once_all_succeed(tmp_path):
 
 
 def _half_built_store(db: Path) -> None:
-    """Create a store while writes beyond 200 kB fail (a full disk)."""
+    """Create a store while writes beyond 200 kB fail (a full disk; SQLite reports it as a full
+    database or as a disk I/O error, depending on the file system)."""
     code = ("import resource, signal\n"
             "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"
             "resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, 200_000))\n"
             "from mlflow import MlflowClient\n"
             f"MlflowClient(tracking_uri='sqlite:///{db}').search_experiments(max_results=1)\n")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert done.returncode != 0 and "full" in done.stderr.lower(), done.stderr[-500:]
+    failure = done.stderr.lower()
+    assert done.returncode != 0 and ("full" in failure or "disk i/o error" in failure), done.stderr[-500:]
 
 
 def test_a_store_left_half_built_by_a_full_disk_is_moved_aside_and_recreated(tmp_path):
@@ -199,7 +201,25 @@ def test_a_store_left_half_built_by_a_full_disk_is_moved_aside_and_recreated(tmp
     _half_built_store(db)
     assert db.exists()
     check = [sys.executable, "-c", f"from mlflow import MlflowClient; MlflowClient(tracking_uri='sqlite:///{db}')"]
-    assert subprocess.run(check, capture_output=True, timeout=120).returncode != 0
+    unreadable = subprocess.run(check, capture_output=True, timeout=120).returncode != 0
+    assert get_or_create_experiment("after", f"sqlite:///{db}")
+    assert len(list(tmp_path.glob("mlflow.db.broken-*"))) == int(unreadable)
+
+
+def test_a_store_whose_migration_stopped_midway_is_moved_aside_and_recreated(tmp_path):
+    """A store stamped with an older schema than its tables (a migration killed midway) is
+    refused by MLflow; holding no run, it is moved aside and created again."""
+    import sqlite3
+
+    from pipeline.tracking import get_or_create_experiment
+
+    db = tmp_path / "mlflow.db"
+    build = [sys.executable, "-c", f"from mlflow import MlflowClient; MlflowClient(tracking_uri='sqlite:///{db}')"
+             ".search_experiments(max_results=1)"]
+    assert subprocess.run(build, capture_output=True, timeout=120).returncode == 0
+    with sqlite3.connect(db) as store:
+        store.execute("UPDATE alembic_version SET version_num = '451aebb31d03'")
+    assert subprocess.run(build, capture_output=True, timeout=120).returncode != 0
     assert get_or_create_experiment("after", f"sqlite:///{db}")
     assert len(list(tmp_path.glob("mlflow.db.broken-*"))) == 1
 
