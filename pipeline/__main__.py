@@ -109,8 +109,12 @@ def run_job(cfg: DictConfig) -> dict:
 
 
 def _perceptual_note(experiment) -> str:
+    """What the perceptual metric is ('' when no node of the graph scores one)."""
+    from stages import align_score
     from stages.align_score import perceptual_metric
 
+    if not any(node.module is align_score for node in experiment.graph.nodes):
+        return ""
     return perceptual_metric(experiment.context).describe()
 
 

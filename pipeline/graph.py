@@ -3,7 +3,8 @@
 render_observations -> novel_views (per level) -> [observations] -> sample -> decode ->
 align_score, and the prior's branch: the same three stages again with the baseline method
 (`summary.baseline`), whose metrics the summary prints beside the method's as `prior_*`.
-The observations node runs only when a method scores the observations.
+The observations node runs only when a method scores the observations. RGB-D captures
+(`dataset=captures`) run the capture graph instead (pipeline/capture_graph.py).
 """
 from __future__ import annotations
 
@@ -45,7 +46,12 @@ def observation_graph() -> Graph:
 
 
 def experiment_graph(cfg: DictConfig) -> Graph:
-    """The nodes one experiment runs and the nodes holding each branch's per-object metrics."""
+    """The nodes one experiment runs and the nodes holding each branch's per-object metrics; a
+    dataset naming another graph (`dataset.graph: capture`) runs that one."""
+    if cfg.dataset.get("graph") == "capture":
+        from pipeline.capture_graph import capture_graph
+
+        return capture_graph(cfg)
     nodes = observation_nodes()
     results = {METHOD_PREFIX: "align_score"}
     if cfg.summary.prior_baseline:

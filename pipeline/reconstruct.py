@@ -80,18 +80,27 @@ def one_line(exc: BaseException) -> str:
     return "; ".join(part.strip() for part in [str(exc), *getattr(exc, "__notes__", [])] if part.strip())
 
 
-@hydra.main(config_path="../conf", config_name="reconstruct", version_base="1.3")
-def main(cfg: DictConfig) -> None:
-    """Reconstruct one capture and print where the files are."""
+def run(cfg: DictConfig) -> int:
+    """Reconstruct one capture and print where the files are; the exit code (2 for bad input,
+    reported as one `error:` line on stderr)."""
     if OmegaConf.is_missing(cfg, "capture"):
         print("error: give the capture folder: python -m pipeline.reconstruct capture=DIR", file=sys.stderr)
-        raise SystemExit(EXIT_BAD_INPUT)
+        return EXIT_BAD_INPUT
     try:
         out = reconstruct(cfg)
     except (ValueError, FileNotFoundError, RuntimeError) as exc:
         print(f"error: {one_line(exc)}", file=sys.stderr)
-        raise SystemExit(EXIT_BAD_INPUT) from None
+        return EXIT_BAD_INPUT
     print(f"reconstruction written to {out}: {', '.join(WRITES)}")
+    return 0
+
+
+@hydra.main(config_path="../conf", config_name="reconstruct", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    """Hydra entry point."""
+    code = run(cfg)
+    if code:
+        raise SystemExit(code)
 
 
 if __name__ == "__main__":

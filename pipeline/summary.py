@@ -67,15 +67,28 @@ def labelled_grid(images: list[Path], labels: list[str], out_stem: Path, max_sid
     return pages
 
 
+CAPTURE_METRICS = (("depth residual median m", "depth_residual_median_m"), ("silhouette IoU", "silhouette_iou"),
+                   ("coverage", "coverage"), ("empty", "empty"))
+
+
 def format_summary(metrics: dict[str, float], note: str) -> str:
-    """A few lines for the terminal."""
+    """A few lines for the terminal: the shape metrics against the ground truth, or, for RGB-D
+    captures (which have none), the agreement with the measured depth."""
     def get(k: str) -> str:
         return f"{metrics[k]:.3f}" if k in metrics else "n/a"
 
-    perceptual = "lpips" if "lpips" in metrics else next((k for k in metrics if k.startswith("stlpips")), "lpips")
-    lines = [f"CD x1e3 {get('cd')}  SD x1e3 {get('sd')}  IoU {get('iou')}  {perceptual} {get(perceptual)}  "
-             f"PSNR {get('psnr')}  empty {get('n_empty')}",
-             f"prior (same objects, same noise): CD {get('prior_cd')}  SD {get('prior_sd')}  IoU {get('prior_iou')}"]
+    if "cd" not in metrics and "silhouette_iou" in metrics:
+        def line(prefix: str) -> str:
+            return "  ".join(f"{label} {metrics[prefix + k]:.4g}" for label, k in CAPTURE_METRICS
+                             if prefix + k in metrics)
+        lines = [f"against the measured depth: {line('')}"]
+        if "prior_silhouette_iou" in metrics:
+            lines.append(f"prior (same capture, same noise): {line('prior_')}")
+    else:
+        perceptual = "lpips" if "lpips" in metrics else next((k for k in metrics if k.startswith("stlpips")), "lpips")
+        lines = [f"CD x1e3 {get('cd')}  SD x1e3 {get('sd')}  IoU {get('iou')}  {perceptual} {get(perceptual)}  "
+                 f"PSNR {get('psnr')}  empty {get('n_empty')}",
+                 f"prior (same objects, same noise): CD {get('prior_cd')}  SD {get('prior_sd')}  IoU {get('prior_iou')}"]
     if note:
         lines.append(note)
     return "\n".join(lines)

@@ -1,8 +1,11 @@
 """Stage "capture result": a capture's reconstruction in its camera frame, an overlay and a report.
 
 The decoded canonical mesh (coloured from the conditioning view, i.e. the photo) is placed in
-the camera frame by the frame its views were made under (OpenCV axes, metres) and written as
-mesh.glb and mesh.ply; an empty prediction writes empty mesh files. It is compared with the
+the camera frame (OpenCV axes, metres) by the frame its views were made under, refined once more
+with the shape: scaled about the camera centre by the factor that puts the reconstruction on
+the measured depth (`fitted_depth_scale`, at most `captures.depth_fit` away from 1; the
+silhouette is unchanged). It is written as mesh.glb and mesh.ply; an empty prediction writes
+empty mesh files. It is compared with the
 capture (stages.capture.report): overlay.png shows the photo, the reconstruction's silhouette
 over it and the depth residual; report.json holds the metrics, object_to_camera, where up came
 from, the method and every sampling setting, and what the reader dropped from the input.
@@ -19,8 +22,8 @@ from PIL import Image
 from pipeline.stage import Stage, read_params
 from stages import sample
 from stages.capture.io import capture_points
-from stages.capture.report import (ReportSettings, box_diagonal, camera_frame_mesh, compare_depth, metrics_of,
-                                   overlay_image)
+from stages.capture.report import (ReportSettings, box_diagonal, camera_frame_mesh, compare_depth,
+                                   fitted_depth_scale, metrics_of, overlay_image)
 
 WRITES = ("mesh.glb", "mesh.ply", "overlay.png", "report.json")
 CONVENTIONS = ("mesh and object_to_camera in the capture's camera frame: OpenCV axes (x right, y down, "
@@ -47,7 +50,7 @@ def stage(cfg: DictConfig) -> Stage:
     """The declaration: the report settings and everything the sample depends on (the report
     records those settings)."""
     return Stage(name="capture_result", version=1,
-                 reads=("captures.report", "captures.refine_rounds", *sample.stage(cfg).reads), needs=("decode", "render_observations"), writes=WRITES, figures=("overlay.png",),
+                 reads=("captures.report", "captures.refine_rounds", "captures.depth_fit", *sample.stage(cfg).reads), needs=("decode", "render_observations"), writes=WRITES, figures=("overlay.png",),
                  doc="Camera-frame mesh, overlay and report of each capture's reconstruction.")
 
 
@@ -64,17 +67,23 @@ def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
     for spec, decoded, views, out in zip(objects, upstream["decode"], upstream["render_observations"], out_dirs):
         capture = spec.load()
         canonical = decoded.mesh
-        mesh = None if canonical is None else camera_frame_mesh(canonical, views.frame)
+        frame, factor = views.frame, 1.0
+        mesh = None if canonical is None else camera_frame_mesh(canonical, frame)
         points, _ = capture_points(capture)
-        comparison = compare_depth(mesh, capture.depth, capture.mask, capture.K, box_diagonal(points),
-                                   report_settings(cfg))
+        diagonal = box_diagonal(points)
+        comparison = compare_depth(mesh, capture.depth, capture.mask, capture.K, diagonal, report_settings(cfg))
+        if mesh is not None:
+            factor = fitted_depth_scale(comparison, capture.depth, float(cfg.captures.depth_fit))
+            frame = frame.scaled_about_camera(factor)
+            mesh = camera_frame_mesh(canonical, frame)
+            comparison = compare_depth(mesh, capture.depth, capture.mask, capture.K, diagonal, report_settings(cfg))
         metrics = metrics_of(comparison, capture.mask)
         for name in ("mesh.glb", "mesh.ply"):
             (out / name).write_bytes(b"" if mesh is None else mesh.export(file_type=name.split(".")[1]))
         Image.fromarray(overlay_image(capture.rgb, capture.mask, comparison)).save(out / "overlay.png")
-        report = {**metrics, "metrics": metrics, "object_to_camera": views.frame.object_to_camera.tolist(),
-                  "scale": views.frame.scale, "up": views.frame.up.tolist(), "up_source": views.frame.up_source,
-                  "method": cfg.method.name, "settings": settings, "input": views.info,
+        report = {**metrics, "metrics": metrics, "object_to_camera": frame.object_to_camera.tolist(),
+                  "scale": frame.scale, "up": frame.up.tolist(), "up_source": frame.up_source,
+                  "depth_fit_factor": factor, "method": cfg.method.name, "settings": settings, "input": views.info,
                   "refine_rounds": int(cfg.captures.refine_rounds), "conventions": CONVENTIONS,
                   "mesh_vertices": 0 if mesh is None else len(mesh.vertices)}
         (out / "report.json").write_text(json.dumps(report, indent=1))

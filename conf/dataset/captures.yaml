@@ -15,6 +15,8 @@ dataset:
 captures:
   refine_rounds: 1      # frame re-fits, each after a sampling round in the previous frame (0: the initial estimate only)
   refine_round: 0       # set per node by the capture graph; leave at 0
+  depth_fit: 0.1        # the final mesh is scaled about the camera centre onto the measured depth, by at most this
+                        # relative change (0: off)
   frame:
     default_up: [0.0, -1.0, 0.0]   # gravity up in OpenCV camera axes when camera.json has none: camera y axis up
     trim: 0.005                    # quantile trimmed off each side of the measured points' box

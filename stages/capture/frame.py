@@ -104,6 +104,13 @@ class ObjectFrame:
         pose[:3, 3] = self.to_canonical(np.zeros((1, 3)))[0]
         return Camera(np.asarray(K, np.float64).copy(), pose, width, height)
 
+    def scaled_about_camera(self, factor: float) -> "ObjectFrame":
+        """The frame scaled by ``factor`` about the camera centre (the same image, every depth
+        times ``factor``)."""
+        T = self.object_to_camera.copy()
+        T[:3] *= factor
+        return ObjectFrame(T, self.up, self.up_source)
+
     def to_dict(self) -> dict:
         """JSON-ready form."""
         return {"object_to_camera": self.object_to_camera.tolist(), "scale": self.scale, "up": self.up.tolist(),

@@ -96,6 +96,21 @@ def compare_depth(mesh: trimesh.Trimesh | None, depth: np.ndarray, mask: np.ndar
     return DepthComparison(rendered > 0, residual, measured, tolerance)
 
 
+def fitted_depth_scale(comparison: DepthComparison, depth: np.ndarray, limit: float,
+                       min_pixels: int = 10) -> float:
+    """The scale about the camera centre that best puts the reconstruction on the measured depth:
+    the median of measured z / reconstruction z over the covered measured pixels, kept within
+    [1 / (1 + limit), 1 + limit]; 1 with fewer than ``min_pixels`` such pixels. Scaling about the
+    camera centre moves every surface point along its own ray: the silhouette stays, every
+    rendered depth is multiplied by the scale."""
+    covered = np.isfinite(comparison.residual)
+    if covered.sum() < min_pixels:
+        return 1.0
+    measured = depth[covered]
+    ratio = float(np.median(measured / (measured + comparison.residual[covered])))
+    return float(np.clip(ratio, 1 / (1 + limit), 1 + limit))
+
+
 def metrics_of(comparison: DepthComparison, mask: np.ndarray) -> dict[str, float]:
     """The report's metrics (module docstring); residual statistics only when some pixel has one."""
     c = comparison

@@ -1,0 +1,172 @@
+"""Reconstructing a capture: the report's metrics on known answers, the captures dataset, the
+capture graph, bad input surfacing as one error line, and `python -m pipeline.reconstruct`
+end to end (outputs, MLflow run, a second call recomputing nothing)."""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from PIL import Image
+
+from pipeline.capture_graph import OBSERVE, RESULT, capture_graph
+from stages.capture.io import CaptureError, MissingCaptureFile, capture_points, read_capture, read_ground_truth
+from stages.capture.report import box_diagonal, compare_depth, fitted_depth_scale, metrics_of, overlay_image
+from stages.capture.simulate import SensorModel, simulate_capture
+from stages.capture_result import WRITES
+from stages.datasets.captures import Captures, capture_fingerprint, capture_folders
+from tests.capture.util import small_settings, write_capture
+from tests.conftest import compose_config, run_pipeline, tracked_runs
+
+BLOB = trimesh.creation.icosphere(3).apply_scale([1.0, 0.8, 0.6])
+EXACT = SensorModel(sigma_base=0.0, sigma_quadratic=0.0, quantization="none", holes_mean=0.0)
+
+
+@pytest.fixture(scope="module")
+def exact(tmp_path_factory) -> Path:
+    """A capture without noise, holes or quantisation (its depth is the ray-cast truth)."""
+    return simulate_capture(BLOB, tmp_path_factory.mktemp("exact") / "blob", small_settings(sensor=EXACT), seed=2)
+
+
+def _comparison(folder: Path, mesh: trimesh.Trimesh | None):
+    capture = read_capture(folder)
+    points, _ = capture_points(capture)
+    comparison = compare_depth(mesh, capture.depth, capture.mask, capture.K, box_diagonal(points))
+    return capture, comparison, metrics_of(comparison, capture.mask)
+
+
+def test_the_truth_itself_explains_its_capture(exact):
+    truth = trimesh.load(read_ground_truth(exact).mesh_path)
+    _, _, metrics = _comparison(exact, truth)
+    assert metrics["depth_residual_median_m"] < 1e-6 and metrics["depth_residual_mean_m"] < 1e-6
+    assert metrics["silhouette_iou"] == pytest.approx(1.0) and metrics["coverage"] == pytest.approx(1.0)
+    assert metrics["empty"] == 0
+
+
+def test_scaling_about_the_camera_gives_a_known_residual(exact):
+    truth = trimesh.load(read_ground_truth(exact).mesh_path)
+    capture, comparison, metrics = _comparison(exact, truth.copy().apply_scale(1.02))
+    measured = capture.depth[comparison.measured]
+    assert metrics["silhouette_iou"] > 0.99
+    np.testing.assert_allclose(comparison.residual[comparison.measured], 0.02 * measured, rtol=1e-4)
+    assert metrics["depth_residual_signed_median_m"] == pytest.approx(0.02 * np.median(measured), rel=1e-4)
+    assert metrics["coverage"] == pytest.approx(np.mean(0.02 * measured <= comparison.tolerance_m))
+
+
+def test_an_empty_reconstruction_explains_nothing(exact):
+    capture, comparison, metrics = _comparison(exact, None)
+    assert metrics["silhouette_iou"] == 0 and metrics["coverage"] == 0 and metrics["empty"] == 1
+    assert "depth_residual_median_m" not in metrics
+    image = overlay_image(capture.rgb, capture.mask, comparison)
+    assert image.dtype == np.uint8 and image.shape[1] % 3 == 0 and image.shape[2] == 3
+
+
+def test_depth_fit_undoes_a_scale_about_the_camera(exact):
+    truth = trimesh.load(read_ground_truth(exact).mesh_path)
+    capture, comparison, _ = _comparison(exact, truth.copy().apply_scale(1.02))
+    assert fitted_depth_scale(comparison, capture.depth, 0.1) == pytest.approx(1 / 1.02, rel=1e-5)
+    assert fitted_depth_scale(comparison, capture.depth, 0.01) == pytest.approx(1 / 1.01)
+    _, empty, _ = _comparison(exact, None)
+    assert fitted_depth_scale(empty, capture.depth, 0.1) == 1.0
+
+
+def test_captures_dataset_lists_folders_and_ignores_ground_truth(exact, tmp_path):
+    root = tmp_path / "captures"
+    shutil.copytree(exact, root / "b")
+    write_capture(root / "a")
+    (root / ".hidden").mkdir()
+    (root / "notes").mkdir()
+    assert [p.name for p in capture_folders(root)] == ["a", "b"]
+    assert [p.name for p in capture_folders(root / "b")] == ["b"]
+    specs = Captures(root=str(root)).load()
+    assert [s.object_id for s in specs] == ["a", "b"]
+    assert specs[1].load().mask_source == "mask.png"
+    before = capture_fingerprint(root / "b")
+    (root / "b" / "ground_truth.json").write_text("{}")
+    assert capture_fingerprint(root / "b") == before
+    Image.fromarray(np.zeros((8, 8, 3), np.uint8)).save(root / "a" / "rgb.png")
+    with pytest.raises(CaptureError, match="image sizes differ"):
+        Captures(root=str(root)).load()
+    with pytest.raises(MissingCaptureFile, match="capture folder not found"):
+        capture_folders(tmp_path / "nowhere")
+    with pytest.raises(CaptureError, match="neither a capture folder"):
+        capture_folders(root / "notes")
+
+
+def test_capture_graph_rounds_and_prior_branch(tmp_path):
+    base = ["dataset=captures", f"dataset.root={tmp_path}"]
+    names = [n.name for n in capture_graph(compose_config(base + ["captures.refine_rounds=0"])).nodes]
+    assert names[0] == OBSERVE and "capture_refine1" not in names and names[-1] == RESULT
+    graph = capture_graph(compose_config(base + ["captures.refine_rounds=2"]))
+    names = [n.name for n in graph.nodes]
+    assert names.index("capture_refine2") < names.index("sample") and "decode_round1" in names
+    assert graph.results == {"": RESULT, "prior_": f"{RESULT}_prior"}
+    assert graph.node(f"{RESULT}_prior").upstream["render_observations"] == "capture_refine2"
+    assert all(n.replace["observability.num_views"] == 1 for n in graph.nodes)
+    solo = capture_graph(compose_config(base + ["summary.prior_baseline=false"]))
+    assert list(solo.results) == [""]
+
+
+def test_experiment_graph_runs_captures_through_the_capture_graph(tmp_path):
+    from pipeline.graph import experiment_graph
+
+    cfg = compose_config(["dataset=captures", f"dataset.root={tmp_path}"])
+    names = [n.name for n in experiment_graph(cfg).nodes]
+    assert names[0] == OBSERVE and names[-1] == RESULT
+
+
+def test_bad_input_is_one_error_line_and_writes_nothing(tmp_path, capsys):
+    from pipeline.reconstruct import run
+
+    capture = write_capture(tmp_path / "broken")
+    (capture / "camera.json").unlink()
+    outputs = tmp_path / "outputs"
+    cfg = compose_config([f"capture={capture}", f"paths.outputs={outputs}"], name="reconstruct")
+    assert run(cfg) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: {capture / 'camera.json'}: missing")
+    assert not outputs.exists()
+    write_capture(capture, depth=np.full((40, 48), np.nan, np.float32))
+    assert run(cfg) == 2
+    assert "depth.npy: no depth reading" in capsys.readouterr().err and not outputs.exists()
+    assert run(compose_config([], name="reconstruct")) == 2
+    assert capsys.readouterr().err.startswith("error: give the capture folder")
+
+
+@pytest.fixture(scope="module")
+def small_capture(tmp_path_factory) -> Path:
+    """A small noisy capture (the default sensor) of an ellipsoid."""
+    return simulate_capture(BLOB, tmp_path_factory.mktemp("small") / "ellipsoid", small_settings(), seed=4)
+
+
+def test_reconstruct_end_to_end_and_cached_rerun(small_capture, tmp_path):
+    args = [f"capture={small_capture}", "debug=default", "sampler.steps=4", "guidance.final_steps=2"]
+    proc = run_pipeline(args, tmp_path, module="pipeline.reconstruct")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = tmp_path / "reconstruct" / "ellipsoid"
+    assert sorted(p.name for p in out.iterdir()) == sorted(WRITES)
+    report = json.loads((out / "report.json").read_text())
+    for key in ("depth_residual_median_m", "depth_residual_mean_m", "silhouette_iou", "coverage"):
+        assert np.isfinite(report[key]), key
+    assert np.asarray(report["object_to_camera"]).shape == (4, 4) and report["up_source"] == "camera.json"
+    assert report["method"] == "ours" and report["settings"]["guidance"]["lambda_g"] > 0
+    assert report["input"]["dropped_nonfinite_depth"] == 0 and report["input"]["mask_source"] == "mask.png"
+    mesh = trimesh.load(out / "mesh.ply", process=False)
+    truth = read_ground_truth(small_capture)
+    assert abs(np.median(mesh.vertices[:, 2]) - truth.object_to_camera[2, 3]) < 0.5 * truth.info["size_m"]
+    assert len(mesh.visual.vertex_colors) == len(mesh.vertices)
+    assert trimesh.load(out / "mesh.glb").bounds is not None and Image.open(out / "overlay.png").width > 0
+    runs = tracked_runs(tmp_path, "obsguide")
+    assert len(runs) == 1 and runs.iloc[0]["status"] == "FINISHED"
+    assert runs.iloc[0]["metrics.silhouette_iou"] == pytest.approx(report["silhouette_iou"])
+    assert runs.iloc[0]["metrics.computed.capture_result"] == 1
+    first = (out / "report.json").read_bytes()
+    proc = run_pipeline(args, tmp_path, module="pipeline.reconstruct")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    last = tracked_runs(tmp_path, "obsguide").sort_values("start_time").iloc[-1]
+    computed = [c for c in last.index if c.startswith("metrics.computed.")]
+    assert len(computed) >= 7 and all(last[c] == 0 for c in computed)
+    assert (out / "report.json").read_bytes() == first
