@@ -530,6 +530,36 @@ def _normalisers(obs: AnyObservations, reduction: str,
     return rays, rays
 
 
+class DenseRayNLL(torch.autograd.Function):
+    """Both ray NLL sums over whole count grids in few elementwise passes, each (B,).
+
+    occupancy = -sum hits * log sigmoid(l) = sum hits * softplus(-l) and free = -sum free *
+    log sigmoid(-l) = sum free * softplus(l) (softplus costs half of logsigmoid on CPU), summed
+    pairwise as torch.sum does (a batched dot product accumulates 10^5 terms to 1e-4 relative
+    error), without keeping the graph of either. The backward is the closed form
+    d occupancy / dl = -hits * (1 - sigmoid(l)), d free / dl = free * sigmoid(l), from the
+    sigmoid saved by the forward: the guided step's energy costs a fraction of what autograd
+    through the same expression costs, with gradients equal to float rounding.
+    """
+
+    @staticmethod
+    def forward(ctx, logits: torch.Tensor, hits: torch.Tensor, free: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, N) logits and count grids -> (occupancy, free) sums, each (B,)."""
+        occupancy = (hits * F.softplus(-logits)).sum(dim=1)
+        free_term = (free * F.softplus(logits)).sum(dim=1)
+        ctx.save_for_backward(torch.sigmoid(logits), hits, free)
+        return occupancy, free_term
+
+    @staticmethod
+    def backward(ctx, grad_occupancy: torch.Tensor, grad_free: torch.Tensor
+                 ) -> tuple[torch.Tensor, None, None]:
+        """sigmoid * (g_occ hits + g_free free) - g_occ hits; the counts get no gradient."""
+        p, hits, free = ctx.saved_tensors
+        weighted_hits = hits * grad_occupancy[:, None]
+        return p * torch.addcmul(weighted_hits, free, grad_free[:, None]) - weighted_hits, None, None
+
+
 def ray_nll_terms(logits: torch.Tensor, obs: Observations, reduction: str = "sum") -> dict[str, torch.Tensor]:
     """Reduced, unweighted occupancy and free-space terms of the ray NLL, each (B,).
 
@@ -556,8 +586,7 @@ def ray_nll_terms(logits: torch.Tensor, obs: Observations, reduction: str = "sum
             raise ValueError(f"batched observations have B={obs.batch_size} "
                              f"but logits have B={logits.shape[0]}")
         if obs.dense_hits is not None:
-            occupancy = -(obs.dense_hits.to(logits) * F.logsigmoid(flat)).sum(dim=1)
-            free_term = -(obs.dense_free.to(logits) * F.logsigmoid(-flat)).sum(dim=1)
+            occupancy, free_term = DenseRayNLL.apply(flat, obs.dense_hits.to(logits), obs.dense_free.to(logits))
         else:
             batch, voxel = obs.batch_index.to(logits.device), obs.voxel_index.to(logits.device)
             values = flat[batch, voxel]

@@ -327,6 +327,29 @@ def test_batched_matches_separate_calls() -> None:
     torch.testing.assert_close(shared, ray_nll(logits, [obs_list[0]] * 3))
 
 
+def test_dense_counts_give_the_gather_path_values_and_gradients() -> None:
+    """The dense energy (closed-form backward) against the gather over active voxels."""
+    from dataclasses import replace
+
+    obs_list = [RayObservations.from_points(*random_rays(60, 20 + b), 8) for b in range(3)]
+    dense = BatchedRayObservations.from_list(obs_list)
+    assert dense.dense_hits is not None
+    gather = replace(dense, dense_hits=None, dense_free=None)
+    for dtype, tol in ((torch.float64, 1e-12), (torch.float32, 1e-5)):
+        logits = (6 * torch.randn(3, 8, 8, 8, generator=torch.Generator().manual_seed(3))).to(dtype)
+        weights = torch.tensor([0.3, 1.0, 2.5], dtype=dtype)
+        results = []
+        for obs in (dense, gather):
+            x = logits.clone().requires_grad_(True)
+            terms = ray_nll_terms(x, obs, "per_ray")
+            (grad,) = torch.autograd.grad((weights * (terms["occupancy"] + 0.7 * terms["free"])).sum(), x)
+            results.append((terms["occupancy"], terms["free"], grad))
+        for a, b in zip(*results):
+            torch.testing.assert_close(a, b, rtol=tol, atol=tol)
+    x = torch.randn(3, 8, 8, 8, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda v: ray_nll(v, dense, 0.7, "mean"), (x,))
+
+
 def test_extreme_logits_are_finite() -> None:
     obs = RayObservations.from_points(*random_rays(50, 11), 8)
     signs = torch.where(torch.rand(2, 8, 8, 8, generator=torch.Generator().manual_seed(1)) > 0.5, 1.0, -1.0)
