@@ -54,11 +54,13 @@ def run_pipeline(args: list[str], tmp, module: str = "pipeline"):
 
 
 def tracked_runs(store, experiment: str):
-    """The runs of an experiment of the store ``store/mlflow.db`` as a DataFrame."""
+    """The runs of an experiment of the store ``store/mlflow.db`` as a DataFrame (the process's
+    tracking URI is restored afterwards: a test relying on $MLFLOW_TRACKING_URI sees its own)."""
     import mlflow
+    from mlflow.tracking._tracking_service.utils import _use_tracking_uri
 
-    mlflow.set_tracking_uri(f"sqlite:///{store}/mlflow.db")
-    return mlflow.search_runs(experiment_names=[experiment])
+    with _use_tracking_uri(f"sqlite:///{store}/mlflow.db"):
+        return mlflow.search_runs(experiment_names=[experiment])
 
 
 @pytest.fixture(scope="session")
