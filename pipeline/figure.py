@@ -1,7 +1,7 @@
 """`python -m pipeline.figure`: the README's picture, regenerated from the pipeline's own entries.
 
 For the first `figure.objects` objects of the configured experiment (any override applies):
-the ground truth, the prior and the configured method, rendered from one oblique view each,
+the ground truth, the prior and the configured method, rendered in one grey from one oblique view each,
 with the object id and both CDs under the row; written to `figure.out` (a small PNG).
 """
 from __future__ import annotations
@@ -11,6 +11,7 @@ from pathlib import Path
 
 import hydra
 import numpy as np
+import trimesh
 from omegaconf import DictConfig, open_dict
 from PIL import Image, ImageDraw, ImageFont
 
@@ -25,9 +26,23 @@ from stages.rendering.cameras import orbit_camera
 CAPTION = 22
 
 
+GREY = (175, 175, 175, 255)
+
+
+def _grey(mesh):
+    """The mesh in one shaded grey: the picture compares geometry, and decoded colours are
+    mostly the photo's white background."""
+    if mesh is None:
+        return None
+    plain = mesh.copy()
+    plain.visual = trimesh.visual.ColorVisuals(plain, vertex_colors=np.tile(GREY, (len(plain.vertices), 1)))
+    return plain
+
+
 def _row(meshes: list, size: int) -> np.ndarray:
+    """One object's meshes rendered side by side from one oblique camera."""
     camera = orbit_camera(35.0, 25.0, 1.6, size, size, 280.0 * size / 256)
-    return np.concatenate([render_views(m, [camera])[0] for m in meshes], axis=1)
+    return np.concatenate([render_views(_grey(m), [camera])[0] for m in meshes], axis=1)
 
 
 @hydra.main(config_path="../conf", config_name="figure", version_base="1.3")
