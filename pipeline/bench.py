@@ -22,7 +22,7 @@ from omegaconf import DictConfig, OmegaConf
 from hydra.utils import instantiate
 
 from pipeline import config as _config  # noqa: F401
-from pipeline.cache import atomic_write_json, atomic_write_text
+from pipeline.cache import write_report
 from pipeline.experiment import Experiment
 from pipeline.graph import NOVEL, RENDER, method_config, observation_graph
 from stages.align_score import perceptual_metric
@@ -260,11 +260,8 @@ def main(cfg: DictConfig) -> None:
     result["score"] = score_cost(experiment, inputs)
     result["methods"] = method_costs(experiment, inputs, cfg.bench.method_steps, list(cfg.bench.methods))
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    out = Path(cfg.paths.outputs) / "bench"
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(out / "bench.json", result)
     md = to_markdown(result)
-    atomic_write_text(out / "bench.md", md)
+    write_report(Path(cfg.paths.outputs) / "bench", "bench", result, md)
     print(md)
 
 

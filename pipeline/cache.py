@@ -37,7 +37,7 @@ from typing import Any
 from omegaconf import DictConfig
 
 from pipeline.stage import Stage, read_params
-from stages.atomic import (atomic_save_npz, atomic_write_bytes, atomic_write_json, atomic_write_text,  # noqa: F401
+from stages.atomic import (atomic_save_npz, atomic_write_bytes, atomic_write_json, atomic_write_text, write_report,  # noqa: F401
                            fsync_dir)
 
 MANIFEST = "manifest.json"

@@ -32,7 +32,7 @@ import trimesh
 from omegaconf import DictConfig, OmegaConf
 
 from pipeline import config as _config  # noqa: F401  (registers ${repo_root:})
-from pipeline.cache import atomic_write_json, atomic_write_text
+from pipeline.cache import write_report
 from pipeline.capture_graph import RESULT, capture_graph
 from pipeline.experiment import Experiment
 from stages.capture.io import GROUND_TRUTH_FILE, read_ground_truth
@@ -153,10 +153,8 @@ def main(cfg: DictConfig) -> None:
              f"{cfg.sampler.steps} steps, {cfg.captures.refine_rounds} frame re-fit(s), {settings.width}x{settings.height} "
              f"px, capture seeds {b.seed}..{int(b.seed) + len(rows) - 1}; {time.perf_counter() - start:.0f} s")
     result = {"setup": setup, "rows": rows, "summary": summarise(rows, b.targets), "computed": ex.computed}
-    out = Path(cfg.paths.outputs) / "capture_bench"
-    atomic_write_json(out / "capture_bench.json", result)
     markdown = to_markdown(result)
-    atomic_write_text(out / "capture_bench.md", markdown)
+    write_report(Path(cfg.paths.outputs) / "capture_bench", "capture_bench", result, markdown)
     print(markdown)
 
 

@@ -28,7 +28,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from pipeline import config as _config  # noqa: F401
-from pipeline.cache import atomic_write_json, atomic_write_text
+from pipeline.cache import write_report
 from pipeline.experiment import Experiment
 from pipeline.graph import BASELINE_PREFIX, METHOD_PREFIX, RENDER, method_config
 from pipeline.summary import labelled_grid
@@ -169,8 +169,7 @@ def main(cfg: DictConfig) -> None:
     out = Path(cfg.paths.outputs) / "quality"
     md = to_markdown(result)
     for stem in ("quality", f"quality_{cfg.dataset.name}_{cfg.observability.name}"):
-        atomic_write_json(out / f"{stem}.json", result)
-        atomic_write_text(out / f"{stem}.md", md)
+        write_report(out, stem, result, md)
     run = experiment.executor.runs[experiment.graph.results[BASELINE_PREFIX]]
     labels = [f"{o.object_id}   CD {row['cd']:.2f}" for o, row in zip(experiment.objects, outcome.prior_rows)]
     labelled_grid([e / "novel_views.png" for e in run.entries], labels, out / "prior_sheet")

@@ -55,6 +55,14 @@ def atomic_write_json(path: str | os.PathLike[str], obj: Any) -> Path:
     return atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
+def write_report(folder: str | os.PathLike[str], stem: str, result: Any, markdown: str) -> Path:
+    """A benchmark's or report's ``<stem>.json`` (the numbers) and ``<stem>.md`` (the table a
+    person reads) in ``folder``, each written atomically; the Markdown path."""
+    folder = Path(folder)
+    atomic_write_json(folder / f"{stem}.json", result)
+    return atomic_write_text(folder / f"{stem}.md", markdown)
+
+
 def atomic_save_npz(path: str | os.PathLike[str], **arrays: Any) -> Path:
     """Save arrays as an uncompressed .npz at exactly `path` (no suffix is added), atomically."""
     import numpy as np
