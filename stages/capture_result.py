@@ -50,7 +50,8 @@ def stage(cfg: DictConfig) -> Stage:
     """The declaration: the report settings and everything the sample depends on (the report
     records those settings)."""
     return Stage(name="capture_result", version=1,
-                 reads=("captures.report", "captures.refine_rounds", "captures.depth_fit", *sample.stage(cfg).reads), needs=("decode", "render_observations"), writes=WRITES, figures=("overlay.png",),
+                 reads=("captures.report", "captures.refine_rounds", "captures.depth_fit", *sample.stage(cfg).reads),
+                 needs=("decode", "render_observations"), writes=WRITES, figures=("overlay.png",),
                  doc="Camera-frame mesh, overlay and report of each capture's reconstruction.")
 
 

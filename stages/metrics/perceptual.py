@@ -77,8 +77,9 @@ def psnr(pred: np.ndarray, gt: np.ndarray) -> float:
 class PerceptualMetric:
     """LPIPS / ST-LPIPS / PSNR / SSIM between rendered and reference views of one object.
 
-    ``net`` picks the backbone of LPIPS and, unless ``fallback_net`` is given, of ST-LPIPS (vgg as in the paper; alex is about
-    3x faster on CPU; squeeze only for LPIPS, as ST-LPIPS ships no squeeze weights). LPIPS is used only if torchvision's weight file is in the hub cache
+    ``net`` picks the backbone of LPIPS and, unless ``fallback_net`` is given, of ST-LPIPS (vgg
+    as in the paper; alex is about 3x faster on CPU; squeeze only for LPIPS, as ST-LPIPS ships
+    no squeeze weights). LPIPS is used only if torchvision's weight file is in the hub cache
     (``lpips_available``, ``lpips_reason`` tells why not and how to enable it). With
     ``allow_fallback`` ST-LPIPS is always computed too; without it, missing LPIPS weights
     raise RuntimeError. ``device`` defaults to CUDA when available.

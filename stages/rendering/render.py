@@ -2,8 +2,9 @@
 
 Rendering runs in one long-lived worker process per calling process, a fresh
 interpreter, so its EGL context is created in a process that never loaded torch: Mesa's
-EGL was seen to segfault when its first context was created late in a torch-heavy process. A worker that dies is restarted once and the frame retried; a
-second death raises a clear error. Inside the worker one renderer per image size is kept
+EGL was seen to segfault when its first context was created late in a torch-heavy process.
+A worker that dies is restarted once and the frame retried; a second death raises a clear
+error. Inside the worker one renderer per image size is kept
 alive, because creating an EGL context costs far more than a frame (~4 ms at 256 x 256).
 """
 from __future__ import annotations
