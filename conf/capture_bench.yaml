@@ -8,7 +8,7 @@ defaults:
   - _self_
 bench:
   meshes: [torus, trefoil_knot, spring, star, blob, dumbbell, rocket, stairs, mushroom, goblet]
-  seed: 100               # capture i is simulated with seed + i (seeds 0-9 chose the capture guidance below: held out)
+  seed: 100               # capture i is simulated with seed + i (seeds 0-3 chose the capture guidance below: held out)
   captures: ${paths.outputs}/capture_bench/captures   # simulated capture folders (kept while settings and seeds hold)
   capture: {}             # simulator settings over its defaults (conf/simulate_capture.yaml lists them)
   num_points: 20000       # surface samples per mesh for the Chamfer distance
@@ -21,7 +21,7 @@ dataset:
   objects: ${bench.meshes}
   num_objects: null
 guidance:                 # captures: a stronger final projection onto the observations (chosen on captures
-  final_steps: 100        # simulated with seeds 0-9: median silhouette IoU 0.67 -> 0.82 against 20 steps at 100)
+  final_steps: 100        # of 4 meshes, seeds 0-3: median silhouette IoU 0.67 -> 0.82 against 20 steps at 100)
   final_lr: 300.0
 summary:
   prior_baseline: true    # the benchmark compares with the prior's branch
