@@ -28,14 +28,22 @@ def levels() -> list[str]:
     return [o.name for o in sorted(options, key=lambda o: o.num_views)]
 
 
+NOT_SHOWN = "—"
+"""A cell the table leaves out by design (the single-view prior at several views)."""
+
+
 @dataclass
 class Cell:
-    """One metric value (None when the run is missing)."""
+    """One metric value (None when the run is missing, or when ``shown`` is false: left out by
+    design)."""
 
     value: float | None
+    shown: bool = True
 
     def fmt(self) -> str:
-        """Three significant digits, or 'missing'."""
+        """Three significant digits, '—' for a cell left out by design, or 'missing'."""
+        if not self.shown:
+            return NOT_SHOWN
         if self.value is None or not math.isfinite(self.value):
             return "missing"
         return f"{self.value:.3g}" if abs(self.value) < 1000 else f"{self.value:.0f}"
@@ -88,7 +96,7 @@ def _best(table: dict, metric: str) -> float | None:
 
 def _tex_cell(cell: Cell, best: float | None) -> str:
     text = cell.fmt()
-    if text == "missing":
+    if text in ("missing", NOT_SHOWN):
         return "--"
     return f"\\textbf{{{text}}}" if best is not None and cell.value == best else text
 
@@ -112,8 +120,10 @@ def table1(frame, perceptual: str, spec: DictConfig) -> dict:
     for method in spec.methods:
         cells = {}
         for level in level_names:
-            skip = method.name == "prior" and level != spec.single_view_only_at
-            run = None if skip else _pick(frame, **{"method.name": method.name, "observability.name": level})
+            if method.name == "prior" and level != spec.single_view_only_at:
+                cells.update({f"{level}.{k}": Cell(None, shown=False) for k in ("cd", "sd", "perceptual", "iou")})
+                continue
+            run = _pick(frame, **{"method.name": method.name, "observability.name": level})
             for k, c in _values(run, perceptual).items():
                 cells[f"{level}.{k}"] = c
         rows.append({"label": method.label, "tex": method.label, "cells": cells, "found": True})

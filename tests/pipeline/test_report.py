@@ -26,3 +26,17 @@ def test_table2_keeps_the_paper_rows_and_says_missing(tmp_path):
 
 def test_levels_come_from_the_observability_group_in_order_of_views():
     assert levels() == ["low", "medium", "high"]
+
+
+def test_table1_leaves_the_single_view_prior_out_at_several_views_and_says_missing():
+    from pipeline.report import table1
+
+    cfg = compose_config(name="report")
+    frame = pd.DataFrame({"params.method.name": ["prior", "prior", "ours"],
+                          "params.observability.name": ["low", "high", "high"],
+                          "metrics.cd": [21.0, 21.0, 4.0], "metrics.sd": [50.0, 50.0, 27.0],
+                          "metrics.iou": [0.6, 0.6, 0.85], "metrics.stlpips_alex": [0.17, 0.17, 0.15]})
+    rows = {r["label"]: r["cells"] for r in table1(frame, "metrics.stlpips_alex", cfg.tables.table1)["rows"]}
+    prior, ours = rows["Prior (SAM 3D role)"], rows["Ours"]
+    assert prior["low.cd"].fmt() == "21" and prior["high.cd"].fmt() == "—" and prior["medium.sd"].fmt() == "—"
+    assert ours["high.cd"].fmt() == "4" and ours["low.cd"].fmt() == "missing"
