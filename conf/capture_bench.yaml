@@ -20,9 +20,6 @@ dataset:
   root: ${bench.captures}
   objects: ${bench.meshes}
   num_objects: null
-guidance:                 # captures: a stronger final projection onto the observations (chosen on captures
-  final_steps: 100        # of 4 meshes, seeds 0-3: median silhouette IoU 0.67 -> 0.82 against 20 steps at 100)
-  final_lr: 300.0
 summary:
   prior_baseline: true    # the benchmark compares with the prior's branch
 tracking:

@@ -1,13 +1,13 @@
 # obsguide: the default experiment (`python -m pipeline`): guided sampling ("ours") on the
 # embedded benchmark at high observability with the embedded backbone.
 defaults:
-  - dataset: synthetic30
   - observability: high
   - observations: rendered
   - backbone: tiny
   - method: ours
   - sampler: default
   - guidance: default
+  - dataset: synthetic30  # after guidance: a dataset may select its guidance (dataset=captures does)
   - render: default
   - decode: default
   - score: default

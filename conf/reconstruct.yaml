@@ -14,9 +14,6 @@ out: null                 # the output folder; null: ${paths.outputs}/reconstruc
 dataset:
   root: ${capture}
   num_objects: null       # the one capture (also under debug=default)
-guidance:                 # captures: a stronger final projection onto the observations (chosen on captures
-  final_steps: 100        # of 4 meshes, seeds 0-3: median silhouette IoU 0.67 -> 0.82 against 20 steps at 100)
-  final_lr: 300.0
 summary:
   prior_baseline: false   # true: also the baseline's reconstruction (prior_* metrics), placed by the same frame
 hydra:

@@ -30,7 +30,7 @@ from omegaconf import DictConfig, OmegaConf
 from pipeline import config as _config  # noqa: F401
 from pipeline.cache import write_report
 from pipeline.experiment import Experiment
-from pipeline.graph import BASELINE_PREFIX, METHOD_PREFIX, RENDER, method_config
+from pipeline.graph import BASELINE_PREFIX, METHOD_PREFIX, OBSERVATIONS, RENDER, method_config
 from pipeline.summary import labelled_grid
 from stages.align_score import voxel_iou
 from stages.datasets.meshing import load_mesh, occupancy_grid
@@ -52,23 +52,24 @@ def _score(cfg: DictConfig, logits: np.ndarray, gt_mesh) -> tuple[float, float]:
     return float(result.metrics["cd"]), voxel_iou(logits, gt_mesh, cfg.decode.threshold)
 
 
-def _energy(likelihood, logits: torch.Tensor, rays) -> dict[str, float]:
-    """The likelihood's per-ray energy terms of one logit grid."""
-    obs = likelihood.observe(rays, logits.shape[-1])
+def _energy(likelihood, logits: torch.Tensor, obs) -> dict[str, float]:
+    """The likelihood's per-ray energy terms of one logit grid on counted observations."""
     terms = ray_nll_terms(likelihood.grid_logits(logits[None].float()), obs, reduction="per_ray")
     return {name: float(value[0]) for name, value in terms.items()}
 
 
 def reference_rows(experiment: Experiment) -> list[dict]:
-    """Per object: ceiling, observed, violation rates and energies (see the module docstring)."""
+    """Per object: ceiling, observed, violation rates and energies (see the module docstring);
+    the energies read the observations stage's counts where the graph ran it."""
     cfg, backbone = experiment.cfg, experiment.context.backbone
     g = cfg.guidance
     likelihood = likelihood_of(g)
     others = {name: instantiate(g.likelihoods[name]) for name in g.likelihoods}
     ex = experiment.executor
     ours = ex.artifacts(ex.graph.node(ex.graph.results[METHOD_PREFIX]).upstream["decode"])
+    counted = ex.artifacts(OBSERVATIONS) if OBSERVATIONS in ex.runs else [None] * len(ours)
     rows = []
-    for spec, views, decoded in zip(experiment.objects, experiment.executor.artifacts(RENDER), ours):
+    for spec, views, decoded, obs in zip(experiment.objects, ex.artifacts(RENDER), ours, counted):
         gt_mesh = load_mesh(views.gt_path)
         gt = torch.from_numpy(occupancy_grid(gt_mesh, backbone.grid_resolution))
         rays = likelihood_rays(level_rays(cfg, spec.object_id, views, noise_seed(cfg.seed, spec.object_id)))
@@ -80,8 +81,9 @@ def reference_rows(experiment: Experiment) -> list[dict]:
         row["observed_cd"], row["observed_iou"] = _score(cfg, observed, gt_mesh)
         row["gt_violation_rate"] = float(likelihood.violations(rays, gt).float().mean())
         row["gt_violation_rate_by_likelihood"] = {n: float(lk.violations(rays, gt).float().mean()) for n, lk in others.items()}
-        row["gt_energy_per_ray"] = _energy(likelihood, occupancy_logits(gt), rays)
-        row["ours_energy_per_ray"] = _energy(likelihood, torch.from_numpy(decoded.logits), rays)
+        obs = obs if obs is not None else likelihood.observe(rays, backbone.grid_resolution)
+        row["gt_energy_per_ray"] = _energy(likelihood, occupancy_logits(gt), obs)
+        row["ours_energy_per_ray"] = _energy(likelihood, torch.from_numpy(decoded.logits), obs)
         rows.append(row)
     return rows
 

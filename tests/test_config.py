@@ -65,6 +65,15 @@ def test_default_is_the_validated_recipe():
     assert cfg.sampler.cfg_strength == 2.0
 
 
+@pytest.mark.parametrize("name,overrides", [("reconstruct", ["capture=/any"]), ("capture_bench", []),
+                                             ("config", ["dataset=captures", "dataset.root=/any"])])
+def test_every_capture_entry_selects_the_capture_guidance(name, overrides):
+    """conf/guidance/capture.yaml, selected by dataset=captures, whichever entry point composes it."""
+    cfg = compose_config(overrides, name=name)
+    assert (cfg.guidance.final_steps, cfg.guidance.final_lr, cfg.guidance.lambda_g) == (100, 300.0, 2048.0)
+    assert compose_config([*overrides, "guidance=default"], name=name).guidance.final_steps == 20
+
+
 def test_unknown_key_fails_naming_it():
     with pytest.raises(ConfigCompositionException, match="sampler.stepz"):
         compose_config(["sampler.stepz=3"])

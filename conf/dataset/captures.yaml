@@ -2,6 +2,10 @@
 # RGB-D captures in the camera frame (docs/capture.md): one object per capture folder, run through the
 # capture graph (pipeline/capture_graph.py): frame estimate -> guided sampling -> frame re-fit ... ->
 # camera-frame mesh, overlay and report. `python -m pipeline.reconstruct capture=DIR` runs one capture.
+# It selects the capture guidance (conf/guidance/capture.yaml).
+defaults:
+  - override /guidance: capture
+  - _self_
 dataset:
   _target_: stages.datasets.captures.Captures
   name: captures

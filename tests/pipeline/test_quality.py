@@ -1,0 +1,58 @@
+"""`python -m pipeline.quality`: the reference rows it writes, and the energies it reports read
+from the observations stage's counts agree with counting the rays afresh."""
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from tests.conftest import compose_config, run_pipeline
+
+
+@pytest.fixture(scope="module")
+def quality_store(tmp_path_factory):
+    """A debug quality run (2 objects, 4 steps, five views); its outputs folder and quality.json."""
+    store = tmp_path_factory.mktemp("quality")
+    proc = run_pipeline(["debug=default", "observability=high", "tracking.enabled=false"], store, module="pipeline.quality")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "latent ceiling" in proc.stdout
+    return store, json.loads((store / "quality" / "quality.json").read_text())
+
+
+def test_quality_writes_every_reference_row(quality_store):
+    store, result = quality_store
+    for key in ("ceiling_cd", "ceiling_iou", "observed_cd", "observed_iou", "prior_cd", "prior_iou", "ours_cd",
+                "ours_iou", "gt_violation_rate", "gt_energy_per_ray", "ours_energy_per_ray", "shuffled_cd"):
+        assert key in result, key
+    assert set(result["gt_energy_per_ray"]) >= {"occupancy", "free"}
+    assert result["objects"] == 2 and len(result["per_object"]) == 2
+    assert result["ceiling_iou"] > result["prior_iou"] and result["ceiling_cd"] < result["prior_cd"]
+    assert 0.0 <= result["gt_violation_rate"] <= 1.0
+    assert result["ours_over_ceiling_cd"] == pytest.approx(result["ours_cd"] / result["ceiling_cd"])
+    assert (store / "quality" / f"quality_{result['dataset']}_high.md").is_file()
+    assert (store / "quality" / "prior_sheet.png").is_file()
+
+
+def test_reported_energies_equal_a_fresh_count(quality_store):
+    from pipeline.experiment import Experiment
+    from pipeline.quality import _energy, reference_rows
+    from stages.datasets.meshing import load_mesh, occupancy_grid
+    from stages.guidance.likelihoods import occupancy_logits
+    from stages.inputs import level_rays
+    from stages.methods.ours import likelihood_of, likelihood_rays
+    from stages.seeding import noise_seed
+
+    store, result = quality_store
+    cfg = compose_config(["debug=default", "observability=high", "tracking.enabled=false", f"paths.outputs={store}"])
+    cfg.summary.prior_baseline = True
+    experiment = Experiment(cfg, progress=False)
+    assert all(n == 0 for n in experiment.run().computed.values()), "the quality run's entries are reused"
+    rows = reference_rows(experiment)
+    likelihood = likelihood_of(cfg.guidance)
+    for row, spec, views in zip(rows, experiment.objects, experiment.executor.artifacts("render_observations")):
+        rays = likelihood_rays(level_rays(cfg, spec.object_id, views, noise_seed(cfg.seed, spec.object_id)))
+        fresh = likelihood.observe(rays, cfg.backbone.grid_resolution)
+        gt = occupancy_logits(torch.from_numpy(occupancy_grid(load_mesh(views.gt_path), cfg.backbone.grid_resolution)))
+        assert row["gt_energy_per_ray"] == pytest.approx(_energy(likelihood, gt, fresh), rel=1e-5)
+    assert [r["gt_energy_per_ray"] for r in rows] == [o["gt_energy_per_ray"] for o in result["per_object"]]
