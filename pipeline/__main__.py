@@ -109,13 +109,13 @@ def run_job(cfg: DictConfig) -> dict:
 
 
 def _perceptual_note(experiment) -> str:
-    """What the perceptual metric is ('' when no node of the graph scores one)."""
+    """What the perceptual metric is ('' when no node of the graph scores one); builds no network."""
     from stages import align_score
-    from stages.align_score import perceptual_metric
+    from stages.metrics.perceptual import describe_perceptual
 
     if not any(node.module is align_score for node in experiment.graph.nodes):
         return ""
-    return perceptual_metric(experiment.context).describe()
+    return describe_perceptual(experiment.cfg.score.perceptual.net)
 
 
 @hydra.main(config_path="../conf", config_name="config", version_base="1.3")

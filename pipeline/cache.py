@@ -1,7 +1,8 @@
 """The on-disk artifact cache: stage keys, atomic writes, verified per-object entries.
 
 Layout: `<root>/<stage>/<key16>/<object_id>/` holds the files a stage writes for one object plus
-`manifest.json`, written last, with each file's size and sha256. An entry appears under its final
+`manifest.json`, written last, with each file's size and sha256. `<root>/_<kind>/<digest16>/`
+holds a folder derived from complete entries (a run's figure pages), published the same way. An entry appears under its final
 name only by an atomic rename of a finished temporary folder, so a reader never sees half an entry;
 an entry that fails verification later (truncated, edited, no manifest) is removed with a warning
 and rebuilt by the next run.
@@ -29,7 +30,7 @@ import socket
 import threading
 import time
 import warnings
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -303,6 +304,31 @@ class Cache:
         finally:
             _remove_path(tmp)
 
+    def derived(self, kind: str, digest: str, build: Callable[[Path], None]) -> Path:
+        """A folder derived from complete entries (e.g. a run's figure pages, digest of what they
+        show), built once by ``build(temporary folder)`` and published by an atomic rename as
+        ``_<kind>/<digest16>``; later calls return it without building. A folder without its
+        manifest (files removed by hand) is rebuilt; a concurrent build publishing first wins."""
+        final = self.root / f"_{kind}" / digest[:SHORT_KEY_LEN]
+        if (final / MANIFEST).is_file():
+            return final
+        final.parent.mkdir(parents=True, exist_ok=True)
+        tmp = final.parent / _tmp_name(final.name)
+        tmp.mkdir()
+        try:
+            build(tmp)
+            files = {p.relative_to(tmp).as_posix(): _file_record(p) for p in sorted(tmp.rglob("*")) if p.is_file()}
+            atomic_write_json(tmp / MANIFEST, {"kind": kind, "digest": digest, "files": files})
+            if final.exists() and not (final / MANIFEST).is_file():
+                _remove_path(final)
+            with contextlib.suppress(OSError):
+                os.rename(tmp, final)
+            if not (final / MANIFEST).is_file():
+                raise RuntimeError(f"could not publish the derived folder {final}")
+        finally:
+            _remove_path(tmp)
+        return final
+
     def _seal(self, stage: Stage, key: StageKey, object_id: str, tmp: Path) -> None:
         """Check the declared files exist and write the manifest (last) into the temp folder."""
         if (tmp / MANIFEST).exists():
@@ -375,7 +401,8 @@ def sweep_stale_tmp(root: str | os.PathLike[str], max_age_s: float = 3600) -> li
     cutoff = time.time() - max_age_s
     host = socket.gethostname()
     removed = []
-    for path in Path(root).glob(f"*/*/{TMP_PREFIX}*"):
+    stale = [*Path(root).glob(f"*/*/{TMP_PREFIX}*"), *Path(root).glob(f"_*/{TMP_PREFIX}*")]
+    for path in stale:
         owner = _tmp_owner(path.name)
         try:
             old = path.lstat().st_mtime < cutoff

@@ -3,11 +3,12 @@ metrics, each node's key as a tag, the per-object tables, the resolved config, a
 declared figure as labelled grid pages (object id and the branch's CD under each cell)."""
 from __future__ import annotations
 
-import tempfile
+import hashlib
 from pathlib import Path
 
 from omegaconf import OmegaConf
 
+from pipeline.cache import canonical_json
 from pipeline.experiment import Experiment, Outcome
 from pipeline.summary import labelled_grid, per_object_csv
 
@@ -22,27 +23,43 @@ def _labels(objects: list, rows: list[dict]) -> list[str]:
     return labels
 
 
-def figure_pages(experiment: Experiment, out: Path) -> list[Path]:
-    """Write every node's declared figures (per-object sheets, then run figures) under ``out``,
-    once per distinct entry set; returns the files, relative layout <node>/<figure>.png."""
+FIGURE_LAYOUT_VERSION = 1
+"""Bump when the pages' drawing changes: the cached pages of earlier runs are then redrawn."""
+
+
+def _draw_pages(experiment: Experiment, name: str, labels: list[str], folder: Path) -> None:
+    """One node's declared figures as labelled grid pages, then its run figures, into ``folder``."""
     ex = experiment.executor
-    written, seen = [], set()
+    run = ex.runs[name]
+    for figure in run.stage.figures:
+        labelled_grid([entry / figure for entry in run.entries], labels, folder / Path(figure).stem)
+    if hasattr(run.node.module, "run_figures"):
+        run.node.module.run_figures(ex.artifacts(name), folder)
+
+
+def figure_pages(experiment: Experiment) -> list[tuple[str, Path]]:
+    """Every node's figure pages as (node name, folder of PNGs), once per distinct entry set.
+    The pages are a function of the node's key, its objects and their labels: they are drawn
+    once and kept in the cache, so a cached run only logs them."""
+    ex = experiment.executor
+    folders, seen = [], set()
     for name, run in ex.runs.items():
         ident = (run.stage.name, str(run.key))
-        if ident in seen:
+        if ident in seen or not (run.stage.figures or hasattr(run.node.module, "run_figures")):
             continue
         seen.add(ident)
-        folder = out / name
-        folder.mkdir(parents=True, exist_ok=True)
-        rows = ex.rows(run.node.branch) if run.node.branch is not None else []
-        for figure in run.stage.figures:
-            images = [entry / figure for entry in run.entries]
-            written += labelled_grid(images, _labels(experiment.objects, rows), folder / Path(figure).stem)
-        if hasattr(run.node.module, "run_figures"):
-            written += run.node.module.run_figures(ex.artifacts(name), folder)
-        if not any(folder.iterdir()):
-            folder.rmdir()
-    return written
+        labels = _labels(experiment.objects, ex.rows(run.node.branch) if run.node.branch is not None else [])
+        digest = hashlib.sha256(canonical_json({"version": FIGURE_LAYOUT_VERSION, "stage": run.stage.name,
+                                                "key": str(run.key), "entries": [e.name for e in run.entries],
+                                                "labels": labels}).encode()).hexdigest()
+        folder = ex.cache.derived("figures", digest, lambda tmp, n=name, lb=labels: _draw_pages(experiment, n, lb, tmp))
+        if _pages(folder):
+            folders.append((name, folder))
+    return folders
+
+
+def _pages(folder: Path) -> list[Path]:
+    return sorted(folder.glob("*.png"))
 
 
 def log_experiment(run, experiment: Experiment, outcome: Outcome, metrics: dict) -> list[str]:
@@ -56,8 +73,9 @@ def log_experiment(run, experiment: Experiment, outcome: Outcome, metrics: dict)
     if experiment.observation_counts:
         run.log_text(per_object_csv([{"object": o, **c} for o, c in experiment.observation_counts.items()]),
                      "observations.csv")
-    with tempfile.TemporaryDirectory() as tmp:
-        pages = figure_pages(experiment, Path(tmp))
-        if pages:
-            run.log_artifact(tmp, "figures")
-        return [f"figures/{p.relative_to(tmp).as_posix()}" for p in pages]
+    logged = []
+    for name, folder in figure_pages(experiment):
+        for page in _pages(folder):
+            run.log_artifact(page, f"figures/{name}")
+            logged.append(f"figures/{name}/{page.name}")
+    return logged

@@ -38,12 +38,14 @@ def test_single_run_prints_summary_and_tracks(store):
 
 
 def test_rerun_recomputes_nothing_and_prior_is_free(store):
+    drawn = sorted((store / "cache" / "_figures").iterdir())
     proc = run_pipeline(["debug=default"], store)
     assert proc.returncode == 0, proc.stderr[-3000:]
     runs = _runs(store, "obsguide").sort_values("start_time")
     last = runs.iloc[-1]
     computed = [c for c in runs.columns if c.startswith("metrics.computed.")]
     assert computed and all(last[c] == 0 for c in computed)
+    assert sorted((store / "cache" / "_figures").iterdir()) == drawn and drawn and "figures logged: figures/" in proc.stdout, "a cached run logs the pages drawn before"
     proc = run_pipeline(["debug=default", "method=prior"], store)
     assert proc.returncode == 0, proc.stderr[-3000:]
     prior = _runs(store, "obsguide").sort_values("start_time").iloc[-1]

@@ -14,17 +14,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torchvision
 from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 
 PSNR_CAP_DB = 100.0
 """PSNR of identical images (infinite) is reported as this finite value."""
 
-_BACKBONE_WEIGHTS = {
-    "vgg": torchvision.models.VGG16_Weights.IMAGENET1K_V1,
-    "alex": torchvision.models.AlexNet_Weights.IMAGENET1K_V1,
-    "squeeze": torchvision.models.SqueezeNet1_1_Weights.IMAGENET1K_V1,
-}
+BACKBONE_WEIGHT_FILES = {"vgg": "vgg16-397923af.pth", "alex": "alexnet-owt-7be5be79.pth",
+                         "squeeze": "squeezenet1_1-b8a52dc0.pth"}
+"""The hub-cache file names of torchvision's ImageNet weights (``IMAGENET1K_V1``) by LPIPS backbone,
+written out so that asking whether LPIPS can run never imports torchvision (about a second, which
+a cached run should not pay); a test checks them against the pinned torchvision."""
 _STLPIPS_NETS = ("vgg", "alex")
 _NETWORKS: dict[tuple[str, str, str], torch.nn.Module] = {}
 _STLPIPS_NOTE = ("reporting ST-LPIPS (shift-tolerant LPIPS, weights shipped in stlpips-pytorch), "
@@ -33,9 +32,29 @@ _STLPIPS_NOTE = ("reporting ST-LPIPS (shift-tolerant LPIPS, weights shipped in s
 
 def backbone_weight_path(net: str) -> Path:
     """Where torchvision caches the ImageNet weights ``lpips`` needs for backbone ``net``."""
-    if net not in _BACKBONE_WEIGHTS:
-        raise ValueError(f"unknown LPIPS backbone {net!r}; expected one of {sorted(_BACKBONE_WEIGHTS)}")
-    return Path(torch.hub.get_dir()) / "checkpoints" / Path(_BACKBONE_WEIGHTS[net].url).name
+    if net not in BACKBONE_WEIGHT_FILES:
+        raise ValueError(f"unknown LPIPS backbone {net!r}; expected one of {sorted(BACKBONE_WEIGHT_FILES)}")
+    return Path(torch.hub.get_dir()) / "checkpoints" / BACKBONE_WEIGHT_FILES[net]
+
+
+def lpips_unavailable_reason(net: str) -> str:
+    """Why LPIPS with backbone ``net`` cannot run here ('' when its weights are in the hub cache)."""
+    weights = backbone_weight_path(net)
+    if weights.is_file():
+        return ""
+    return (f"LPIPS unavailable: torchvision's ImageNet {net} weights {weights.name} are not in the torch hub "
+            f"cache {weights.parent}; put that file there (set $TORCH_HOME, file under $TORCH_HOME/hub/checkpoints/) "
+            f"or construct lpips.LPIPS(net='{net}') once with network access")
+
+
+def describe_perceptual(net: str, with_stlpips: bool = True) -> str:
+    """Human-readable note on which perceptual metrics a PerceptualMetric(net, allow_fallback=
+    with_stlpips) reports and why, without building its networks."""
+    reason = lpips_unavailable_reason(net)
+    if reason:
+        return f"{reason}; {_STLPIPS_NOTE}"
+    lpips_note = f"LPIPS ({net}, torchvision ImageNet weights from the hub cache)"
+    return f"{lpips_note}; also {_STLPIPS_NOTE}" if with_stlpips else lpips_note
 
 
 def _build(kind: str, net: str, device: str) -> torch.nn.Module:
@@ -92,12 +111,8 @@ class PerceptualMetric:
             raise ValueError(f"ST-LPIPS has weights only for {_STLPIPS_NETS}, not {self.fallback_net!r}; use allow_fallback=False")
         self.net = net
         self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
-        weights = backbone_weight_path(net)
-        self.lpips_available = weights.is_file()
-        self.lpips_reason = "" if self.lpips_available else (
-            f"LPIPS unavailable: torchvision's ImageNet {net} weights {weights.name} are not in the torch hub "
-            f"cache {weights.parent}; put that file there (set $TORCH_HOME, file under $TORCH_HOME/hub/checkpoints/) "
-            f"or construct lpips.LPIPS(net='{net}') once with network access")
+        self.lpips_reason = lpips_unavailable_reason(net)
+        self.lpips_available = not self.lpips_reason
         if not (self.lpips_available or allow_fallback):
             raise RuntimeError(self.lpips_reason)
         self._lpips = _build("lpips", net, self.device) if self.lpips_available else None
@@ -105,10 +120,7 @@ class PerceptualMetric:
 
     def describe(self) -> str:
         """Human-readable note on which perceptual metrics are reported and why."""
-        if self._lpips is None:
-            return f"{self.lpips_reason}; {_STLPIPS_NOTE}"
-        lpips_note = f"LPIPS ({self.net}, torchvision ImageNet weights from the hub cache)"
-        return f"{lpips_note}; also {_STLPIPS_NOTE}" if self._stlpips is not None else lpips_note
+        return describe_perceptual(self.net, self._stlpips is not None)
 
     @torch.inference_mode()
     def _distance(self, model: torch.nn.Module, pred: torch.Tensor, gt: torch.Tensor) -> float:

@@ -1,6 +1,8 @@
 """Perceptual metrics: ST-LPIPS / PSNR / SSIM sanity, LPIPS only from cached weights, never a download."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -72,6 +74,16 @@ def test_lpips_built_offline_from_cached_weights(empty_hub, monkeypatch):
     result = metric.compare(images(0), images(1))
     assert metric.lpips_available and result["lpips"] > 0 and "stlpips_squeeze" not in result
     assert metric.describe().startswith("LPIPS (squeeze")
+
+
+def test_written_out_weight_files_match_the_pinned_torchvision():
+    for net, enum in (("vgg", torchvision.models.VGG16_Weights), ("alex", torchvision.models.AlexNet_Weights),
+                      ("squeeze", torchvision.models.SqueezeNet1_1_Weights)):
+        assert perceptual.BACKBONE_WEIGHT_FILES[net] == Path(enum.IMAGENET1K_V1.url).name
+
+
+def test_note_without_networks_matches_the_metric(metric, empty_hub):
+    assert perceptual.describe_perceptual("vgg") == metric.describe()
 
 
 def test_weight_file_name_follows_torchvision():

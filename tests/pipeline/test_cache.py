@@ -279,3 +279,28 @@ def test_sweep_removes_only_old_tmp_dirs_of_dead_owners(tmp_path: Path) -> None:
         os.utime(path, (old, old))
     assert sweep_stale_tmp(tmp_path, max_age_s=3600) == [dead]
     assert alive.exists() and young.exists()
+
+
+def test_derived_folder_is_built_once_and_rebuilt_without_its_manifest(tmp_path: Path) -> None:
+    cache, builds = Cache(tmp_path), []
+
+    def build(folder: Path) -> None:
+        builds.append(folder)
+        (folder / "page.png").write_bytes(b"png")
+
+    first = cache.derived("figures", "ab" * 32, build)
+    assert (first / "page.png").read_bytes() == b"png" and (first / MANIFEST).is_file()
+    assert cache.derived("figures", "ab" * 32, build) == first and len(builds) == 1
+    (first / MANIFEST).unlink()
+    assert cache.derived("figures", "ab" * 32, build) == first and len(builds) == 2
+    assert [p.name for p in first.parent.iterdir()] == [first.name], "no temporary folder left"
+
+
+def test_failed_derived_build_publishes_nothing(tmp_path: Path) -> None:
+    def build(folder: Path) -> None:
+        (folder / "half.png").write_bytes(b"p")
+        raise RuntimeError("drawing failed")
+
+    with pytest.raises(RuntimeError, match="drawing failed"):
+        Cache(tmp_path).derived("figures", "cd" * 32, build)
+    assert list((tmp_path / "_figures").iterdir()) == []
