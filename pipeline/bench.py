@@ -4,7 +4,9 @@ Prints a table and writes outputs/bench/bench.{json,md}. Keys: step.<batch>.{ung
 guided_s, floor_s, ratio, overhead_vs_floor, guided_gflop, guided_gflop_per_s, guided_op_shares}
 (floor = one forward + backward of the velocity network and the decoder alone), energy_share,
 batching_gain and batching_bound, rays.{build_s, per_s}, score.per_object_s with a
-breakdown, methods.<name>.per_object_s, peak_rss_mb, and the machine it ran on.
+breakdown, methods.<name>.per_object_s, peak_rss_mb, the machine it ran on, and bfloat16.{unguided_s,
+guided_s, speedup_unguided, speedup_guided} at the largest batch (the same step under bfloat16
+autocast, only where the device computes bfloat16 natively; null otherwise).
 """
 from __future__ import annotations
 
@@ -14,6 +16,7 @@ import resource
 import statistics
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import hydra
 import torch
@@ -26,6 +29,7 @@ from pipeline.cache import write_report
 from pipeline.experiment import Experiment
 from pipeline.graph import NOVEL, RENDER, method_config, observation_graph
 from stages.align_score import perceptual_metric
+from stages.backbones.base import bf16_supported
 from stages.datasets.meshing import load_mesh
 from stages.decode import logits_to_mesh
 from stages.guidance.ray_likelihood import ray_nll_terms
@@ -205,6 +209,28 @@ def method_costs(experiment: Experiment, inputs, steps: int, names: list[str]) -
     return out
 
 
+def bfloat16_costs(experiment: Experiment, inputs, batch: int, repeats: int, float32: dict) -> dict | None:
+    """The step at ``batch`` with the backbone under bfloat16 autocast, beside ``float32`` (that
+    step's costs); None unless the configured backbone runs float32 on a device with native bf16."""
+    cfg = experiment.cfg
+    if OmegaConf.select(cfg, "backbone.dtype") != "float32" or not bf16_supported(cfg.backbone.device):
+        return None
+    backbone = instantiate(cfg.backbone, dtype="bfloat16").load()
+    step = step_costs(SimpleNamespace(cfg=cfg, context=SimpleNamespace(backbone=backbone)), inputs, batch, repeats)
+    return {"unguided_s": step["unguided_s"], "guided_s": step["guided_s"],
+            "speedup_unguided": float32["unguided_s"] / step["unguided_s"],
+            "speedup_guided": float32["guided_s"] / step["guided_s"]}
+
+
+def _bfloat16_line(result: dict) -> str:
+    bf = result.get("bfloat16")
+    if bf is None:
+        return "bfloat16 autocast: not measured (the backbone is not float32, or the device has no native bfloat16)"
+    return (f"bfloat16 autocast at batch {max(map(int, result['step']))} (`backbone.dtype=bfloat16`, not the default: "
+            f"samples move): guided step {bf['guided_s']:.4f} s ({bf['speedup_guided']:.2f}x faster than float32), "
+            f"unguided {bf['unguided_s']:.4f} s ({bf['speedup_unguided']:.2f}x)")
+
+
 def to_markdown(result: dict) -> str:
     """The benchmark as Markdown tables."""
     lines = [f"Machine: {result['machine']}", "",
@@ -221,6 +247,7 @@ def to_markdown(result: dict) -> str:
               f"({', '.join(f'{k} {v:.2f}' for k, v in result['score']['breakdown'].items())})",
               f"per-object batch-30 vs batch-1 step time: {result['batching_gain']:.3f} (best possible at the "
               f"{bound['matmul_peak_gflop_per_s']:.0f} GFLOP/s of a 2048^2 fp32 matmul: {bound['best_possible_gain']:.3f})",
+              _bfloat16_line(result),
               "", "Share of a guided step's operator time by kind (torch profiler, self time of aten ops):", "",
               "| batch | " + " | ".join(kinds) + " |", "|---|" + "---|" * len(kinds)]
     lines += [f"| {b} | " + " | ".join(f"{st['guided_op_shares'].get(k, 0.0):.2f}" for k in kinds) + " |"
@@ -256,6 +283,7 @@ def main(cfg: DictConfig) -> None:
     one = result["step"][str(min(cfg.bench.batches))]
     result["batching_gain"] = (big["guided_s"] / max(cfg.bench.batches)) / one["guided_s"]
     result["batching_bound"] = batching_bound(result["step"], matmul_peak_gflop_per_s())
+    result["bfloat16"] = bfloat16_costs(experiment, inputs, max(cfg.bench.batches), cfg.bench.repeats, big)
     result["rays"] = result_rays
     result["score"] = score_cost(experiment, inputs)
     result["methods"] = method_costs(experiment, inputs, cfg.bench.method_steps, list(cfg.bench.methods))

@@ -162,3 +162,10 @@ def test_bench_writes_every_measured_key(tmp_path):
     assert 0 < bench["batching_bound"]["best_possible_gain"] and bench["batching_bound"]["matmul_peak_gflop_per_s"] > 0
     assert set(bench["methods"]) == {"prior", "spacecontrol", "mv", "tto", "ours", "ours_mv"}
     assert bench["peak_rss_mb"] > 0 and "guided GFLOP/s" in (tmp_path / "bench" / "bench.md").read_text()
+    from stages.backbones.base import bf16_supported
+
+    if bf16_supported("cpu"):
+        bf = bench["bfloat16"]
+        assert bf["guided_s"] > 0 and bf["speedup_guided"] == pytest.approx(bench["step"]["2"]["guided_s"] / bf["guided_s"])
+    else:
+        assert bench["bfloat16"] is None and "bfloat16 autocast: not measured" in (tmp_path / "bench" / "bench.md").read_text()

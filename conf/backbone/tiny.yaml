@@ -3,6 +3,7 @@ _target_: stages.backbones.tiny.backbone.TinySpec
 name: tiny
 weights: null          # default: stages/backbones/tiny/weights/tiny.safetensors
 device: cpu
+dtype: float32         # float32 | bfloat16 (autocast of the velocity network and decoder; refused without native bf16)
 batch_size: 30         # objects sampled together
 grid_resolution: 32
 attention_layer: 2     # cross-attention layer read by the MV-SAM3D entropy weighting

@@ -125,6 +125,30 @@ class Backbone(ABC):
         return {"shape": shape.to(self.device)}
 
 
+DTYPES = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch.bfloat16}
+"""Compute precisions a backbone may run at (``backbone.dtype``; anything but float32 is autocast)."""
+
+
+def bf16_supported(device: str) -> bool:
+    """Whether ``device`` computes bfloat16 natively (CPU: AVX512-BF16 or AMX tiles; CUDA: the
+    GPU says), so that bfloat16 is never emulated, slowly, on a machine without it."""
+    if device.startswith("cuda"):
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+
+
+def check_dtype(dtype: str, device: str) -> None:
+    """Raise a clear error naming ``backbone.dtype`` when it is unknown or this device lacks it."""
+    if dtype not in DTYPES:
+        raise ValueError(f"backbone.dtype={dtype!r}: must be one of {tuple(DTYPES)}")
+    if dtype == "float16" and not device.startswith("cuda"):
+        raise ValueError(f"backbone.dtype=float16 needs a CUDA device (backbone.device={device!r}): "
+                         "use backbone.dtype=float32 or bfloat16 on the CPU")
+    if dtype == "bfloat16" and not bf16_supported(device):
+        raise ValueError(f"backbone.dtype=bfloat16 but {device} has no native bfloat16 (CPU: AVX512-BF16 or AMX): "
+                         "use backbone.dtype=float32")
+
+
 @dataclass
 class BackboneSpec(ABC):
     """How to build a backbone: instantiated by Hydra from ``conf/backbone/<name>.yaml``

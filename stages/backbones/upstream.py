@@ -22,11 +22,10 @@ from typing import Any, ClassVar, Iterable, Sequence
 import torch
 from torch import nn
 
-from stages.backbones.base import (Backbone, BackboneSpec, Latent, cfg_active, cfg_combine, grid_to_tokens,
-                                   tokens_to_grid)
+from stages.backbones.base import (DTYPES, Backbone, BackboneSpec, Latent, cfg_active, cfg_combine,  # noqa: F401
+                                   check_dtype, grid_to_tokens, tokens_to_grid)
 
 GPU_DOC = "docs/gpu.md"
-DTYPES = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch.bfloat16}
 # The tiny DINOv2 stand-in of the test instances, loaded through torch.hub like the real one.
 TINY_HUB = Path(__file__).resolve().parent / "sam3d" / "tiny_hub"
 # Attention maps are computed in chunks of query tokens holding at most this many probabilities.
@@ -271,11 +270,7 @@ class UpstreamSpec(BackboneSpec):
     def check(self) -> None:
         """Device, precision, checkpoint folder and upstream package, each failing with the key or file."""
         super().check()
-        if self.dtype not in DTYPES:
-            raise ValueError(f"backbone.dtype={self.dtype!r}: must be one of {tuple(DTYPES)}")
-        if self.dtype == "float16" and not self.device.startswith("cuda"):
-            raise ValueError(f"backbone.dtype=float16 needs a CUDA device (backbone.device={self.device!r}): "
-                             "use backbone.dtype=float32 or bfloat16 on the CPU")
+        check_dtype(self.dtype, self.device)
         if self.tiny_test_model:
             self._check_tiny()
         else:

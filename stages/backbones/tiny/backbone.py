@@ -9,7 +9,8 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from stages.backbones.base import Backbone, BackboneSpec, Latent, ViewBatch, cfg_active, cfg_combine
+from stages.backbones.base import (DTYPES, Backbone, BackboneSpec, Latent, ViewBatch, cfg_active, cfg_combine,
+                                   check_dtype)
 from stages.backbones.tiny.model import VAE, Conditioning, FlowDiT, TinyConfig
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
@@ -52,7 +53,8 @@ class TinyBackbone(Backbone):
     name = "tiny"
 
     def __init__(self, vae: VAE, flow: FlowDiT, latent_mean: torch.Tensor, latent_std: torch.Tensor,
-                 device: str = "cpu"):
+                 device: str = "cpu", dtype: str = "float32"):
+        self.dtype = DTYPES[dtype]
         self.vae, self.flow = vae.eval().to(device), flow.eval().to(device)
         for module in (self.vae, self.flow):
             module.requires_grad_(False)
@@ -62,8 +64,9 @@ class TinyBackbone(Backbone):
         self.mean, self.std = latent_mean.to(device), latent_std.to(device)
 
     @classmethod
-    def load(cls, path: str | Path = DEFAULT_WEIGHTS, device: str = "cpu") -> "TinyBackbone":
-        """Load shipped weights (safetensors: no pickle, nothing executed on load)."""
+    def load(cls, path: str | Path = DEFAULT_WEIGHTS, device: str = "cpu", dtype: str = "float32") -> "TinyBackbone":
+        """Load shipped weights (safetensors: no pickle, nothing executed on load); a ``dtype``
+        other than float32 runs the velocity network and the decoder under autocast (outputs float32)."""
         from safetensors.torch import load_file
 
         path = Path(path)
@@ -74,7 +77,7 @@ class TinyBackbone(Backbone):
         vae, flow = VAE(cfg), FlowDiT(cfg)
         vae.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("vae.")})
         flow.load_state_dict({k[5:]: v for k, v in tensors.items() if k.startswith("flow.")})
-        return cls(vae, flow, tensors["latent_mean"], tensors["latent_std"], device)
+        return cls(vae, flow, tensors["latent_mean"], tensors["latent_std"], device, dtype)
 
     @classmethod
     def random(cls, seed: int = 0, cfg: TinyConfig | None = None) -> "TinyBackbone":
@@ -121,14 +124,23 @@ class TinyBackbone(Backbone):
             null = self.flow.null_condition(B)
             both = Conditioning(torch.cat([cond.proj, null.proj]), torch.cat([cond.tokens, null.tokens]),
                                 torch.cat([cond.glob, null.glob]))
-            out = self.flow(torch.cat([shape, shape]), torch.cat([t, t]), both, want_weights=return_attention)
-            v_all, weights = out if return_attention else (out, None)
+            v_all, weights = self._flow(torch.cat([shape, shape]), torch.cat([t, t]), both, return_attention)
             v = cfg_combine(v_all[:B], v_all[B:], cfg_strength)
             weights = [w[:B] for w in weights] if weights else None
         else:
-            out = self.flow(shape, t, cond, want_weights=return_attention)
-            v, weights = out if return_attention else (out, None)
+            v, weights = self._flow(shape, t, cond, return_attention)
         return ({"shape": v}, weights) if return_attention else {"shape": v}
+
+    def _autocast(self):
+        """Autocast to the backbone's dtype on its device (float32: off)."""
+        return torch.autocast(self.device.type, dtype=self.dtype, enabled=self.dtype != torch.float32)
+
+    def _flow(self, shape: torch.Tensor, t: torch.Tensor, cond: Conditioning, want_weights: bool):
+        """The velocity network at the backbone's dtype: (velocity, attention or None), float32."""
+        with self._autocast():
+            out = self.flow(shape, t, cond, want_weights=want_weights)
+        v, weights = out if want_weights else (out, None)
+        return v.float(), [w.float() for w in weights] if weights else weights
 
     def token_attention(self, attention: torch.Tensor) -> torch.Tensor:
         """Each transformer token is a 2^3 patch of latent cells: broadcast its attention to them."""
@@ -139,8 +151,10 @@ class TinyBackbone(Backbone):
         return cells.reshape(B, P, -1).transpose(1, 2)
 
     def decode_logits(self, shape: torch.Tensor) -> torch.Tensor:
-        """Normalised shape tokens -> occupancy logits (B, 32, 32, 32)."""
-        return self.vae.decode(shape * self.std + self.mean)
+        """Normalised shape tokens -> occupancy logits (B, 32, 32, 32), float32."""
+        with self._autocast():
+            logits = self.vae.decode(shape * self.std + self.mean)
+        return logits.float()
 
     def encode_occupancy(self, grid: torch.Tensor) -> torch.Tensor:
         """Occupancy -> normalised posterior-mean tokens."""
@@ -153,12 +167,15 @@ class TinyBackbone(Backbone):
 class TinySpec(BackboneSpec):
     """The embedded backbone (``backbone=tiny``): weights shipped in the repository.
 
-    Fields: those of :class:`BackboneSpec`; ``weights`` None means the shipped file.
+    Fields: those of :class:`BackboneSpec`; ``weights`` None means the shipped file;
+    ``dtype`` float32 (default) or bfloat16 (the velocity network and the decoder under autocast;
+    refused on a device without native bfloat16; its samples differ, so the fingerprint holds it).
     """
 
     name: str = "tiny"
     batch_size: int = 30
     attention_layer: int = 2
+    dtype: str = "float32"
 
     @property
     def path(self) -> Path:
@@ -166,17 +183,20 @@ class TinySpec(BackboneSpec):
         return Path(self.weights) if self.weights else DEFAULT_WEIGHTS
 
     def weights_fingerprint(self) -> str:
-        """sha256 of the weights file (a moved copy of the same weights reuses the cache)."""
+        """sha256 of the weights file (a moved copy of the same weights reuses the cache), and the
+        dtype unless float32 (it changes the samples; float32 keys stay those of earlier versions)."""
         if not self.path.is_file():
             raise FileNotFoundError(f"backbone.weights: tiny backbone weights not found at {self.path}; "
                                     "train them with `python -m pipeline.train`")
-        return hashlib.sha256(self.path.read_bytes()).hexdigest()
+        digest = hashlib.sha256(self.path.read_bytes()).hexdigest()
+        return digest if self.dtype == "float32" else f"{digest}:{self.dtype}"
 
     def check(self) -> None:
         """The device exists and the weights file is a complete safetensors file of matching grid size."""
         from safetensors.torch import load_file
 
         super().check()
+        check_dtype(self.dtype, self.device)
         if not self.path.is_file():
             raise FileNotFoundError(f"backbone.weights: tiny backbone weights not found at {self.path}")
         try:
@@ -190,4 +210,4 @@ class TinySpec(BackboneSpec):
 
     def load(self) -> TinyBackbone:
         """The loaded model."""
-        return TinyBackbone.load(self.path, device=self.device)
+        return TinyBackbone.load(self.path, device=self.device, dtype=self.dtype)
