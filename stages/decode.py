@@ -19,7 +19,7 @@ from skimage import measure
 from pipeline.stage import Stage
 from stages.datasets.meshing import outward
 from stages.rendering.cameras import Camera, project
-from stages.rendering.render import render_depth
+from stages.rendering.render import render_depths
 
 STAGE = Stage(
     name="decode", version=3,
@@ -63,8 +63,7 @@ def colour_from_views(mesh: trimesh.Trimesh, rgbs: list[np.ndarray], cameras: li
     """Per-vertex RGBA from the views that see each vertex; the rest from the nearest seen vertex."""
     colors = np.zeros((len(mesh.vertices), 3), np.uint8)
     seen = np.zeros(len(mesh.vertices), bool)
-    for rgb, cam in zip(rgbs, cameras):
-        depth = render_depth(mesh, cam)
+    for rgb, cam, depth in zip(rgbs, cameras, render_depths(mesh, cameras)):
         u, v, z = project(mesh.vertices, cam)
         inside = (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
         ok = np.zeros_like(inside)

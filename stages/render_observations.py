@@ -16,7 +16,7 @@ from PIL import Image
 
 from pipeline.stage import Stage
 from stages.rendering.cameras import Camera, orbit_camera, project
-from stages.rendering.render import render_mesh
+from stages.rendering.render import render_mesh_views
 from stages.seeding import object_rng
 
 STAGE = Stage(
@@ -69,7 +69,7 @@ def render_object(cfg: DictConfig, spec, out: Path) -> None:
     mesh = spec.load()
     rng = object_rng(cfg.seed, spec.object_id, "views")
     views = select_views(candidate_cameras(cfg, rng), cfg.render.max_views, rng)
-    renders = [render_mesh(mesh, cam) for cam in views]
+    renders = render_mesh_views(mesh, views)
     np.savez_compressed(out / "views.npz", rgb=np.stack([r.rgb for r in renders]),
                         mask=np.stack([r.mask for r in renders]), depth=np.stack([r.depth for r in renders]))
     (out / "cameras.json").write_text(json.dumps([c.to_dict() for c in views]))

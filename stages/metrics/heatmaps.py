@@ -15,7 +15,7 @@ from scipy.spatial import cKDTree
 
 from stages.metrics.chamfer import GeometryResult
 from stages.rendering.cameras import Camera
-from stages.rendering.render import render_mesh
+from stages.rendering.render import render_mesh_views
 
 COLORMAP = "jet"
 _TITLE_HEIGHT = 14
@@ -55,7 +55,9 @@ def _white(camera: Camera) -> np.ndarray:
 
 def render_views(mesh: trimesh.Trimesh | None, cameras: list[Camera]) -> np.ndarray:
     """uint8 (V,H,W,3): the mesh rendered on white from each camera (all white if ``mesh`` is None)."""
-    return np.stack([_white(c) if mesh is None else render_mesh(mesh, c).rgb for c in cameras])
+    if mesh is None:
+        return np.stack([_white(c) for c in cameras])
+    return np.stack([r.rgb for r in render_mesh_views(mesh, cameras)])
 
 
 def render_turntable(mesh: trimesh.Trimesh | None, cameras: list[Camera]) -> np.ndarray:

@@ -57,8 +57,9 @@ def _scene(mesh: trimesh.Trimesh, camera: Camera, background: tuple[float, float
 
 
 def _worker_main() -> None:
-    """Worker loop over pickled frames on stdin/stdout: (mesh, camera, background, depth_only)
-    in, (rgb, depth) out. Anything the libraries print goes to stderr, not the protocol."""
+    """Worker loop over pickled requests on stdin/stdout: (mesh, cameras, background, depth_only)
+    in, one (rgb, depth) per camera out (the mesh crosses the pipe once for all its views).
+    Anything the libraries print goes to stderr, not the protocol."""
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     if not hasattr(np, "infty"):  # pyrender 0.1.45 still uses the alias numpy 2 removed
         np.infty = np.inf
@@ -70,19 +71,22 @@ def _worker_main() -> None:
     renderers: dict[tuple[int, int], object] = {}
     while True:
         try:
-            mesh, camera, background, depth_only = pickle.load(requests)
+            mesh, cameras, background, depth_only = pickle.load(requests)
         except EOFError:
             return
-        key = (camera.width, camera.height)
-        if key not in renderers:
-            renderers[key] = pyrender.OffscreenRenderer(*key)
-        scene = _scene(mesh, camera, background)
-        if depth_only:
-            rgb, depth = None, renderers[key].render(scene, flags=pyrender.RenderFlags.DEPTH_ONLY)
-        else:
-            rgb, depth = renderers[key].render(scene)
-            rgb = np.ascontiguousarray(rgb[..., :3])
-        pickle.dump((rgb, depth.astype(np.float32)), reply, protocol=pickle.HIGHEST_PROTOCOL)
+        frames = []
+        for camera in cameras:
+            key = (camera.width, camera.height)
+            if key not in renderers:
+                renderers[key] = pyrender.OffscreenRenderer(*key)
+            scene = _scene(mesh, camera, background)
+            if depth_only:
+                rgb, depth = None, renderers[key].render(scene, flags=pyrender.RenderFlags.DEPTH_ONLY)
+            else:
+                rgb, depth = renderers[key].render(scene)
+                rgb = np.ascontiguousarray(rgb[..., :3])
+            frames.append((rgb, depth.astype(np.float32)))
+        pickle.dump(frames, reply, protocol=pickle.HIGHEST_PROTOCOL)
         reply.flush()
 
 
@@ -115,8 +119,8 @@ class _Worker:
                 self._proc.kill()
         self._proc = None
 
-    def request(self, payload: tuple) -> tuple:
-        """Send one frame request; on a dead worker restart it and retry once."""
+    def request(self, payload: tuple) -> list[tuple]:
+        """Send one request (a mesh and its cameras); on a dead worker restart it and retry once."""
         with self._lock:
             for attempt in range(2):
                 if self._proc is None or self._owner != os.getpid() or self._proc.poll() is not None:
@@ -146,13 +150,29 @@ def render_mesh(mesh: trimesh.Trimesh, camera: Camera,
     Materials are double-sided, so the nearest surface is what is seen whatever the
     triangles' winding (meshes from the wild are often inconsistent).
     """
-    rgb, depth = _WORKER.request((mesh, camera, tuple(background), False))
-    return RenderResult(rgb=rgb, mask=depth > 0, depth=depth)
+    return render_mesh_views(mesh, [camera], background)[0]
+
+
+def render_mesh_views(mesh: trimesh.Trimesh, cameras: list[Camera],
+                      background: tuple[float, float, float] = (1.0, 1.0, 1.0)) -> list[RenderResult]:
+    """:func:`render_mesh` from each camera, in one request: the same frames, with the mesh sent
+    to the worker once (per-view pickling was about half of a 256 x 256 frame's cost)."""
+    if not cameras:
+        return []
+    frames = _WORKER.request((mesh, list(cameras), tuple(background), False))
+    return [RenderResult(rgb=rgb, mask=depth > 0, depth=depth) for rgb, depth in frames]
 
 
 def render_depth(mesh: trimesh.Trimesh, camera: Camera) -> np.ndarray:
     """Depth only (about twice as fast as a full render)."""
-    return _WORKER.request((mesh, camera, (1.0, 1.0, 1.0), True))[1]
+    return render_depths(mesh, [camera])[0]
+
+
+def render_depths(mesh: trimesh.Trimesh, cameras: list[Camera]) -> list[np.ndarray]:
+    """:func:`render_depth` from each camera, in one request."""
+    if not cameras:
+        return []
+    return [depth for _, depth in _WORKER.request((mesh, list(cameras), (1.0, 1.0, 1.0), True))]
 
 
 if __name__ == "__main__":

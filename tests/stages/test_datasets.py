@@ -14,7 +14,7 @@ from stages.datasets.synthetic import object_seed, synthetic_object
 from stages.observations import clean, from_views, load_user_observation
 from stages.render_observations import candidate_cameras, object_rng, select_views
 from stages.rendering.cameras import check_rigid, orbit_camera
-from stages.rendering.render import render_mesh
+from stages.rendering.render import render_depth, render_depths, render_mesh, render_mesh_views
 from tests.conftest import compose_config
 
 
@@ -31,6 +31,17 @@ def test_training_and_evaluation_seeds_never_overlap():
     eval_seeds = {object_seed("eval", i) for i in range(30)}
     train_seeds = {object_seed("train", i) for i in range(100_000)}
     assert not eval_seeds & train_seeds
+
+
+def test_views_rendered_in_one_request_equal_single_frames():
+    _, mesh = synthetic_object("eval", 1, resolution=40)
+    cams = [orbit_camera(az, 20, 1.6, 96, 80 + 16 * (az == 200), 105.0) for az in (0, 90, 200)]
+    batched, depths = render_mesh_views(mesh, cams), render_depths(mesh, cams)
+    for cam, frame, depth in zip(cams, batched, depths):
+        single = render_mesh(mesh, cam)
+        assert np.array_equal(frame.rgb, single.rgb) and np.array_equal(frame.depth, single.depth)
+        assert frame.rgb.shape[:2] == (cam.height, cam.width) and np.array_equal(depth, render_depth(mesh, cam))
+    assert render_mesh_views(mesh, []) == [] and render_depths(mesh, []) == []
 
 
 def test_backprojected_depth_lies_on_the_surface():
