@@ -1,6 +1,7 @@
 """The embedded default backbone (``backbone=tiny``) behind the common interface."""
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 from dataclasses import dataclass
@@ -132,8 +133,10 @@ class TinyBackbone(Backbone):
         return ({"shape": v}, weights) if return_attention else {"shape": v}
 
     def _autocast(self):
-        """Autocast to the backbone's dtype on its device (float32: off)."""
-        return torch.autocast(self.device.type, dtype=self.dtype, enabled=self.dtype != torch.float32)
+        """Autocast to the backbone's dtype on its device (float32: no context at all)."""
+        if self.dtype == torch.float32:
+            return contextlib.nullcontext()
+        return torch.autocast(self.device.type, dtype=self.dtype)
 
     def _flow(self, shape: torch.Tensor, t: torch.Tensor, cond: Conditioning, want_weights: bool):
         """The velocity network at the backbone's dtype: (velocity, attention or None), float32."""
