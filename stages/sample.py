@@ -41,12 +41,19 @@ def stage(cfg: DictConfig) -> Stage:
                  doc="Shape latents of the configured method (ours, a baseline, or the prior's branch).")
 
 
+def _needs_rays(method, counted) -> bool:
+    """Whether the method needs the rays themselves: a method that only scores them with the
+    likelihood reads the observations stage's counts instead (building a batch's rays costs
+    about 0.4 s and 16 MB per object at five views)."""
+    return method.uses_rays and not (method.uses_likelihood and counted is not None)
+
+
 def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
     """Sample the batch; a non-finite latent is an error (nothing of the batch is cached)."""
     cfg, backbone = ctx.cfg, ctx.backbone
     method = instantiate(cfg.method)
     counted = upstream.get("observations", [None] * len(objects))
-    inputs = [object_inputs(cfg, spec.object_id, views, backbone, method.num_views(cfg), method.uses_rays, obs)
+    inputs = [object_inputs(cfg, spec.object_id, views, backbone, method.num_views(cfg), _needs_rays(method, obs), obs)
               for spec, views, obs in zip(objects, upstream["render_observations"], counted)]
     latents, traces = method.sample(backbone, inputs, cfg, ctx.progress)
     latents = latents.numpy()

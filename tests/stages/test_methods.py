@@ -52,3 +52,17 @@ def test_guidance_lowers_energy_and_chamfer_relative_to_the_prior(tmp_path):
         results[name] = (energy, np.mean(cds))
     assert torch.all(results["ours"][0] < results["prior"][0])
     assert results["ours"][1] < results["prior"][1]
+
+
+def test_likelihood_methods_read_counts_instead_of_building_rays():
+    """With the observations stage's counts, ours and tto build no rays; SpaceControl, which
+    voxelises the points themselves, still does; without counts every ray method does."""
+    from hydra.utils import instantiate
+
+    from pipeline.graph import method_config
+    from stages.sample import _needs_rays
+
+    counts = object()
+    needs = {name: _needs_rays(instantiate(method_config(name)), counts) for name in ("ours", "tto", "spacecontrol", "prior")}
+    assert needs == {"ours": False, "tto": False, "spacecontrol": True, "prior": False}
+    assert _needs_rays(instantiate(method_config("ours")), None)
