@@ -304,3 +304,11 @@ def test_failed_derived_build_publishes_nothing(tmp_path: Path) -> None:
     with pytest.raises(RuntimeError, match="drawing failed"):
         Cache(tmp_path).derived("figures", "cd" * 32, build)
     assert list((tmp_path / "_figures").iterdir()) == []
+
+
+def test_sweep_removes_stale_tmp_dirs_of_derived_folders(tmp_path: Path) -> None:
+    dead = tmp_path / "_figures" / f".tmp-0123456789abcdef@{os.uname().nodename}~999999999~ab12"
+    dead.mkdir(parents=True)
+    old = time.time() - 7200
+    os.utime(dead, (old, old))
+    assert sweep_stale_tmp(tmp_path, max_age_s=3600) == [dead]
