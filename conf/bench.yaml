@@ -8,6 +8,10 @@ bench:
   objects: 8            # evaluation objects used for the method and scoring timings
   method_steps: 50      # sampling steps for the per-method timings
   methods: [prior, spacecontrol, mv, tto, ours, ours_mv]
+  table2:
+    enabled: false      # true: also time `python -m pipeline +ablation=table2 -m` from an empty cache (renders
+                        # included), then fully cached, in a fresh temporary store (about 12 minutes on 2 cores)
+    overrides: []       # extra overrides of that sweep (the tests pass debug sizes)
 tracking:
   enabled: false
 hydra:

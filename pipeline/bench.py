@@ -6,7 +6,9 @@ guided_s, floor_s, ratio, overhead_vs_floor, guided_gflop, guided_gflop_per_s, g
 batching_gain and batching_bound, rays.{build_s, per_s}, score.per_object_s with a
 breakdown, methods.<name>.per_object_s, peak_rss_mb, the machine it ran on, and bfloat16.{unguided_s,
 guided_s, speedup_unguided, speedup_guided} at the largest batch (the same step under bfloat16
-autocast, only where the device computes bfloat16 natively; null otherwise).
+autocast, only where the device computes bfloat16 natively; null otherwise), and with
+``bench.table2.enabled=true`` table2.{cold_s, cached_s}: the Table 2 sweep from an empty cache
+and then fully cached, as a user runs it (null otherwise).
 """
 from __future__ import annotations
 
@@ -14,6 +16,9 @@ import os
 import platform
 import resource
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -222,6 +227,33 @@ def bfloat16_costs(experiment: Experiment, inputs, batch: int, repeats: int, flo
             "speedup_guided": float32["guided_s"] / step["guided_s"]}
 
 
+def table2_times(cfg: DictConfig) -> dict | None:
+    """Wall seconds of the Table 2 sweep (``+ablation=table2 -m``, plus ``bench.table2.overrides``)
+    from an empty cache, renders included, then fully cached: subprocesses in a fresh temporary
+    store, its own MLflow store included; None unless ``bench.table2.enabled``."""
+    if not cfg.bench.table2.enabled:
+        return None
+    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
+    times = {}
+    with tempfile.TemporaryDirectory(prefix="obsguide-table2-") as store:
+        args = [sys.executable, "-m", "pipeline", "+ablation=table2", *cfg.bench.table2.overrides,
+                f"paths.outputs={store}", "-m"]
+        for name in ("cold_s", "cached_s"):
+            start = time.perf_counter()
+            proc = subprocess.run(args, cwd=Path(__file__).resolve().parents[1], env=env, capture_output=True, text=True)
+            if proc.returncode != 0:
+                raise RuntimeError(f"the Table 2 sweep failed ({' '.join(args[1:])}): {proc.stderr[-2000:]}")
+            times[name] = time.perf_counter() - start
+    return times
+
+
+def _table2_line(result: dict) -> str:
+    t = result.get("table2")
+    if t is None:
+        return "Table 2 sweep: not timed (bench.table2.enabled=true times it, about 12 minutes)"
+    return f"Table 2 sweep: {t['cold_s']:.0f} s from an empty cache (renders included), {t['cached_s']:.1f} s fully cached"
+
+
 def _bfloat16_line(result: dict) -> str:
     bf = result.get("bfloat16")
     if bf is None:
@@ -247,7 +279,7 @@ def to_markdown(result: dict) -> str:
               f"({', '.join(f'{k} {v:.2f}' for k, v in result['score']['breakdown'].items())})",
               f"per-object batch-30 vs batch-1 step time: {result['batching_gain']:.3f} (best possible at the "
               f"{bound['matmul_peak_gflop_per_s']:.0f} GFLOP/s of a 2048^2 fp32 matmul: {bound['best_possible_gain']:.3f})",
-              _bfloat16_line(result),
+              _bfloat16_line(result), _table2_line(result),
               "", "Share of a guided step's operator time by kind (torch profiler, self time of aten ops):", "",
               "| batch | " + " | ".join(kinds) + " |", "|---|" + "---|" * len(kinds)]
     lines += [f"| {b} | " + " | ".join(f"{st['guided_op_shares'].get(k, 0.0):.2f}" for k in kinds) + " |"
@@ -288,6 +320,7 @@ def main(cfg: DictConfig) -> None:
     result["score"] = score_cost(experiment, inputs)
     result["methods"] = method_costs(experiment, inputs, cfg.bench.method_steps, list(cfg.bench.methods))
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    result["table2"] = table2_times(cfg)
     md = to_markdown(result)
     write_report(Path(cfg.paths.outputs) / "bench", "bench", result, md)
     print(md)

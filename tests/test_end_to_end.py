@@ -148,7 +148,9 @@ def test_bench_writes_every_measured_key(tmp_path):
     import json
 
     result = run_pipeline(["debug=default", "bench.batches=[1,2]", "bench.repeats=1", "bench.objects=2",
-                           "bench.method_steps=2"], tmp_path, module="pipeline.bench")
+                           "bench.method_steps=2", "bench.table2.enabled=true",
+                           'bench.table2.overrides=["debug=default","dataset.num_objects=1","table2.short_steps=2",'
+                           '"table2.long_steps=2"]'], tmp_path, module="pipeline.bench")
     assert result.returncode == 0, result.stderr[-3000:]
     bench = json.loads((tmp_path / "bench" / "bench.json").read_text())
     for batch in ("1", "2"):
@@ -162,6 +164,7 @@ def test_bench_writes_every_measured_key(tmp_path):
     assert 0 < bench["batching_bound"]["best_possible_gain"] and bench["batching_bound"]["matmul_peak_gflop_per_s"] > 0
     assert set(bench["methods"]) == {"prior", "spacecontrol", "mv", "tto", "ours", "ours_mv"}
     assert bench["peak_rss_mb"] > 0 and "guided GFLOP/s" in (tmp_path / "bench" / "bench.md").read_text()
+    assert bench["table2"]["cold_s"] > bench["table2"]["cached_s"] > 0, "the cached sweep reuses the cold one's entries"
     from stages.backbones.base import bf16_supported
 
     if bf16_supported("cpu"):
