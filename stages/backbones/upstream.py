@@ -22,8 +22,8 @@ from typing import Any, ClassVar, Iterable, Sequence
 import torch
 from torch import nn
 
-from stages.backbones.base import (DTYPES, Backbone, BackboneSpec, Latent, cfg_active, cfg_combine,  # noqa: F401
-                                   check_dtype, grid_to_tokens, tokens_to_grid)
+from stages.backbones.base import (Backbone, BackboneSpec, Latent, cfg_active, cfg_combine, check_dtype,
+                                   grid_to_tokens, tokens_to_grid)
 
 GPU_DOC = "docs/gpu.md"
 # The tiny DINOv2 stand-in of the test instances, loaded through torch.hub like the real one.

@@ -10,9 +10,10 @@ from typing import ClassVar
 
 import torch
 
+from stages.backbones.base import DTYPES
 from stages.backbones.sam3d.backbone import (DECODER, GENERATOR, PIPELINE, Sam3dBackbone, build_parts, in_float32,
                                              load_weights, read_configs)
-from stages.backbones.upstream import DTYPES, UpstreamSpec, import_upstream, rerandomise_zero_layers
+from stages.backbones.upstream import UpstreamSpec, import_upstream, rerandomise_zero_layers
 
 PACKAGE = "sam3d_objects"
 # Its models package __init__ imports the stage-2 sparse modules (spconv): skipped.

@@ -9,9 +9,10 @@ from typing import ClassVar
 
 import torch
 
+from stages.backbones.base import DTYPES
 from stages.backbones.trellis.backbone import (DECODER, FLOW, PIPELINE, TrellisBackbone, TrellisParts, build_model,
                                                load_parts)
-from stages.backbones.upstream import DTYPES, UpstreamSpec, import_upstream, rerandomise_zero_layers
+from stages.backbones.upstream import UpstreamSpec, import_upstream, rerandomise_zero_layers
 
 PACKAGE = "trellis"
 # Its package __init__ imports the pipelines (rembg), renderers and representations: skipped.
