@@ -21,7 +21,6 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from types import SimpleNamespace
 
 import hydra
 import torch
@@ -34,7 +33,7 @@ from pipeline.cache import write_report
 from pipeline.experiment import Experiment
 from pipeline.graph import NOVEL, RENDER, method_config, observation_graph
 from stages.align_score import perceptual_metric
-from stages.backbones.base import bf16_supported
+from stages.backbones.base import Backbone, bf16_supported
 from stages.datasets.meshing import load_mesh
 from stages.decode import logits_to_mesh
 from stages.guidance.ray_likelihood import ray_nll_terms
@@ -64,9 +63,8 @@ def _median_time(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
-def step_costs(experiment: Experiment, inputs, batch: int, repeats: int) -> dict:
+def step_costs(cfg: DictConfig, bb: Backbone, inputs, batch: int, repeats: int) -> dict:
     """Unguided, guided and floor cost of one sampling step at ``batch`` objects."""
-    cfg, bb = experiment.cfg, experiment.context.backbone
     objs = [inputs[i % len(inputs)] for i in range(batch)]
     cond = bb.condition(view_batch(objs, 0, False))
     interval = tuple(cfg.sampler.cfg_interval)
@@ -214,14 +212,13 @@ def method_costs(experiment: Experiment, inputs, steps: int, names: list[str]) -
     return out
 
 
-def bfloat16_costs(experiment: Experiment, inputs, batch: int, repeats: int, float32: dict) -> dict | None:
+def bfloat16_costs(cfg: DictConfig, inputs, batch: int, repeats: int, float32: dict) -> dict | None:
     """The step at ``batch`` with the backbone under bfloat16 autocast, beside ``float32`` (that
     step's costs); None unless the configured backbone runs float32 on a device with native bf16."""
-    cfg = experiment.cfg
     if OmegaConf.select(cfg, "backbone.dtype") != "float32" or not bf16_supported(cfg.backbone.device):
         return None
     backbone = instantiate(cfg.backbone, dtype="bfloat16").load()
-    step = step_costs(SimpleNamespace(cfg=cfg, context=SimpleNamespace(backbone=backbone)), inputs, batch, repeats)
+    step = step_costs(cfg, backbone, inputs, batch, repeats)
     return {"unguided_s": step["unguided_s"], "guided_s": step["guided_s"],
             "speedup_unguided": float32["unguided_s"] / step["unguided_s"],
             "speedup_guided": float32["guided_s"] / step["guided_s"]}
@@ -309,13 +306,13 @@ def main(cfg: DictConfig) -> None:
     result = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
                          f"{cfg.threads} threads", "step": {}}
     for b in cfg.bench.batches:
-        result["step"][str(b)] = step_costs(experiment, inputs, b, cfg.bench.repeats)
+        result["step"][str(b)] = step_costs(cfg, bb, inputs, b, cfg.bench.repeats)
     big = result["step"][str(max(cfg.bench.batches))]
     result["energy_share"] = big["energy_s"] / big["guided_s"]
     one = result["step"][str(min(cfg.bench.batches))]
     result["batching_gain"] = (big["guided_s"] / max(cfg.bench.batches)) / one["guided_s"]
     result["batching_bound"] = batching_bound(result["step"], matmul_peak_gflop_per_s())
-    result["bfloat16"] = bfloat16_costs(experiment, inputs, max(cfg.bench.batches), cfg.bench.repeats, big)
+    result["bfloat16"] = bfloat16_costs(cfg, inputs, max(cfg.bench.batches), cfg.bench.repeats, big)
     result["rays"] = result_rays
     result["score"] = score_cost(experiment, inputs)
     result["methods"] = method_costs(experiment, inputs, cfg.bench.method_steps, list(cfg.bench.methods))

@@ -121,7 +121,7 @@ def table1(frame, perceptual: str, spec: DictConfig) -> dict:
         cells = {}
         for level in level_names:
             if method.name == "prior" and level != spec.single_view_only_at:
-                cells.update({f"{level}.{k}": Cell(None, shown=False) for k in ("cd", "sd", "perceptual", "iou")})
+                cells.update({f"{level}.{k}": Cell(None, shown=False) for k in _values(None, perceptual)})
                 continue
             run = _pick(frame, **{"method.name": method.name, "observability.name": level})
             for k, c in _values(run, perceptual).items():

@@ -22,8 +22,8 @@ from typing import Any, ClassVar, Iterable, Sequence
 import torch
 from torch import nn
 
-from stages.backbones.base import (Backbone, BackboneSpec, Latent, cfg_active, cfg_combine, check_dtype,
-                                   grid_to_tokens, tokens_to_grid)
+from stages.backbones.base import (Backbone, BackboneSpec, Latent, autocast_context, cfg_active, cfg_combine,
+                                   check_dtype, grid_to_tokens, tokens_to_grid)
 
 GPU_DOC = "docs/gpu.md"
 # The tiny DINOv2 stand-in of the test instances, loaded through torch.hub like the real one.
@@ -198,7 +198,7 @@ class UpstreamBackbone(Backbone):
 
     def autocast(self):
         """The configured precision (float32: autocast off)."""
-        return torch.autocast(self.device.type, dtype=self.dtype, enabled=self.dtype != torch.float32)
+        return autocast_context(self.device, self.dtype)
 
     @abstractmethod
     def shape_velocity(self, shape: torch.Tensor, t: float, tokens: torch.Tensor) -> torch.Tensor:

@@ -1,7 +1,6 @@
 """The embedded default backbone (``backbone=tiny``) behind the common interface."""
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 from dataclasses import dataclass
@@ -10,8 +9,8 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from stages.backbones.base import (DTYPES, Backbone, BackboneSpec, Latent, ViewBatch, cfg_active, cfg_combine,
-                                   check_dtype)
+from stages.backbones.base import (DTYPES, Backbone, BackboneSpec, Latent, ViewBatch, autocast_context, cfg_active,
+                                   cfg_combine, check_dtype)
 from stages.backbones.tiny.model import VAE, Conditioning, FlowDiT, TinyConfig
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
@@ -132,15 +131,9 @@ class TinyBackbone(Backbone):
             v, weights = self._flow(shape, t, cond, return_attention)
         return ({"shape": v}, weights) if return_attention else {"shape": v}
 
-    def _autocast(self):
-        """Autocast to the backbone's dtype on its device (float32: no context at all)."""
-        if self.dtype == torch.float32:
-            return contextlib.nullcontext()
-        return torch.autocast(self.device.type, dtype=self.dtype)
-
     def _flow(self, shape: torch.Tensor, t: torch.Tensor, cond: Conditioning, want_weights: bool):
         """The velocity network at the backbone's dtype: (velocity, attention or None), float32."""
-        with self._autocast():
+        with autocast_context(self.device, self.dtype):
             out = self.flow(shape, t, cond, want_weights=want_weights)
         v, weights = out if want_weights else (out, None)
         return v.float(), [w.float() for w in weights] if weights else weights
@@ -155,7 +148,7 @@ class TinyBackbone(Backbone):
 
     def decode_logits(self, shape: torch.Tensor) -> torch.Tensor:
         """Normalised shape tokens -> occupancy logits (B, 32, 32, 32), float32."""
-        with self._autocast():
+        with autocast_context(self.device, self.dtype):
             logits = self.vae.decode(shape * self.std + self.mean)
         return logits.float()
 
