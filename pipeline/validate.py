@@ -17,9 +17,10 @@ from stages.guidance.ray_likelihood import REDUCTIONS, TERMS
 OBSERVATION_SOURCES = ("rendered", "files")
 MIN_INTEGERS = (("sampler.steps", 1), ("backbone.batch_size", 1), ("score.num_points", 100),
                 ("observability.num_views", 1), ("render.max_views", 1), ("render.pixel_stride", 1),
-                ("render.novel_views", 1), ("decode.upsample", 1), ("seed", 0), ("threads", 1))
+                ("render.novel_views", 1), ("decode.upsample", 1), ("seed", 0), ("threads", 1),
+                ("guidance.fill_enclosure", 0), ("guidance.fill_min_views", 1))
 NON_NEGATIVE = ("guidance.lambda_g", "guidance.lambda_f", "guidance.lambda_v", "sampler.cfg_strength",
-                "render.depth_noise", "guidance.posterior_max")
+                "render.depth_noise", "guidance.posterior_max", "guidance.fill_hidden")
 
 
 class ConfigError(ValueError):
@@ -93,6 +94,7 @@ def validate(cfg: DictConfig) -> None:
     g = cfg.guidance
     _require(g.reduction in REDUCTIONS, "guidance.reduction", g.reduction, f"must be one of {REDUCTIONS}")
     _require(g.terms in TERMS, "guidance.terms", g.terms, f"must be one of {TERMS}")
+    _require(g.fill_enclosure <= 6, "guidance.fill_enclosure", g.fill_enclosure, "counts axis directions: 0 to 6")
     _require(0 <= g.cooldown_start <= 1, "guidance.cooldown_start", g.cooldown_start, "must be in [0, 1]")
     _named(cfg, "guidance.schedule", "guidance.schedules")
     _named(cfg, "guidance.likelihood", "guidance.likelihoods")

@@ -61,10 +61,19 @@ def report_settings(cfg: DictConfig) -> ReportSettings:
     return ReportSettings(coverage_tolerance=float(r.coverage_tolerance), coverage_min_m=float(r.coverage_min_m))
 
 
+def _grouped(params: dict, group: str) -> dict:
+    """``params`` with the dotted keys of ``group`` gathered under ``params[group]`` (the report
+    shows the guidance as one section)."""
+    prefix = f"{group}."
+    inner = {key[len(prefix):]: value for key, value in params.items() if key.startswith(prefix)}
+    outer = {key: value for key, value in params.items() if not key.startswith(prefix)}
+    return {**outer, group: inner} if inner else outer
+
+
 def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
     """Place, compare and report each capture's reconstruction."""
     cfg = ctx.cfg
-    settings = read_params(sample.stage(cfg), cfg)
+    settings = _grouped(read_params(sample.stage(cfg), cfg), "guidance")
     for spec, decoded, views, out in zip(objects, upstream["decode"], upstream["render_observations"], out_dirs):
         capture = spec.load()
         canonical = decoded.mesh

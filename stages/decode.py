@@ -1,11 +1,20 @@
 """Stage "decode": latent -> occupancy logits -> coloured mesh (.glb, .ply).
 
+For a method that guides with the observations (`Method.uses_likelihood`) and
+`guidance.fill_hidden` > 0, the hidden cavities of the logits are filled before meshing
+(stages/guidance/hidden.py): free space no ray saw, enclosed and at least that many voxels
+from the seen free space and bounded by the sample's own occupancy in at least
+`guidance.fill_enclosure` of the six axis directions, when the rays come from at least
+`guidance.fill_min_views` camera centres. The rays are those the sample was guided by (its key, upstream of
+this one, holds what fixes them).
+
 Appearance for the embedded backbone: each vertex takes the colour of the first
 conditioning view that sees it (projection with a depth test against the predicted
 surface); unseen vertices take the nearest seen colour.
 """
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,18 +25,37 @@ import trimesh
 from scipy.spatial import cKDTree
 from skimage import measure
 
+from hydra.utils import instantiate
+from omegaconf import DictConfig
+
 from pipeline.stage import Stage
 from stages.datasets.meshing import outward
+from stages.guidance.hidden import filled_batch
+from stages.inputs import level_rays
+from stages.methods.ours import likelihood_rays
 from stages.rendering.cameras import Camera, project
 from stages.rendering.render import render_depths
+from stages.seeding import noise_seed
 
-STAGE = Stage(
-    name="decode", version=3,
-    reads=("decode", "backbone.name", "backbone.fingerprint"),
-    needs=("sample", "render_observations"),
-    writes=("logits.npy", "pred.glb", "pred.ply"),
-    batch="backbone.batch_size",
-    doc="Occupancy logits and a coloured marching-cubes mesh of each sample.")
+BASE_READS = ("decode", "backbone.name", "backbone.fingerprint")
+FILL_FILE = "hidden_fill.json"
+FILL_READS = ("guidance.fill_hidden", "guidance.fill_enclosure", "guidance.fill_min_views")
+
+
+def fills_hidden(cfg: DictConfig) -> bool:
+    """Whether this decode fills hidden cavities: a method guided by the observations and
+    guidance.fill_hidden > 0 (baselines never see the rays here either)."""
+    return cfg.guidance.fill_hidden > 0 and instantiate(cfg.method).uses_likelihood
+
+
+def stage(cfg: DictConfig) -> Stage:
+    """The declaration: with hidden-cavity filling the key also holds the fill depth."""
+    fill = fills_hidden(cfg)
+    reads = BASE_READS + (FILL_READS if fill else ())
+    writes = ("logits.npy", "pred.glb", "pred.ply") + ((FILL_FILE,) if fill else ())
+    return Stage(name="decode", version=3, reads=reads, needs=("sample", "render_observations"), writes=writes,
+                 batch="backbone.batch_size",
+                 doc="Occupancy logits (hidden cavities filled for guided methods) and a coloured marching-cubes mesh.")
 
 
 @dataclass
@@ -82,13 +110,23 @@ def colour_from_views(mesh: trimesh.Trimesh, rgbs: list[np.ndarray], cameras: li
 
 def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
     """Decode the batch's latents, mesh each one and colour it from the views that conditioned it."""
-    backbone = ctx.backbone
+    cfg, backbone = ctx.cfg, ctx.backbone
     latents = torch.from_numpy(np.stack([s.latent for s in upstream["sample"]]))
     with torch.no_grad():
-        logits = backbone.decode_logits(latents.to(backbone.device)).cpu().numpy()
-    for lg, sample, views, out in zip(logits, upstream["sample"], upstream["render_observations"], out_dirs):
+        logits = backbone.decode_logits(latents.to(backbone.device)).cpu()
+    views_list = upstream["render_observations"]
+    if fills_hidden(cfg):
+        rays = [likelihood_rays(level_rays(cfg, spec.object_id, views, noise_seed(cfg.seed, spec.object_id)))
+                for spec, views in zip(objects, views_list)]
+        logits, filled = filled_batch(logits, rays, cfg.decode.threshold, cfg.guidance.fill_hidden,
+                                       cfg.guidance.fill_enclosure, cfg.guidance.fill_min_views)
+        for out, count in zip(out_dirs, filled):
+            (out / FILL_FILE).write_text(json.dumps({"filled_voxels": count}))
+    else:
+        logits = logits.numpy()
+    for lg, sample, views, out in zip(logits, upstream["sample"], views_list, out_dirs):
         used = range(sample.views_used)
-        write_entry(out, lg, ctx.cfg.decode.threshold, ctx.cfg.decode.upsample, [views.rgb[i] for i in used],
+        write_entry(out, lg, cfg.decode.threshold, cfg.decode.upsample, [views.rgb[i] for i in used],
                     [views.cameras[i] for i in used])
 
 

@@ -87,7 +87,10 @@ def test_unknown_group_option_fails():
 @pytest.mark.parametrize("override,key", [("sampler.steps=-3", "sampler.steps"), ("guidance.lambda_g=-1", "guidance.lambda_g"),
                                           ("guidance.lambda_f=-0.5", "guidance.lambda_f"), ("guidance.reduction=avg", "guidance.reduction"),
                                           ("guidance.schedule=wiggle", "guidance.schedule"), ("sampler.steps=2.5", "sampler.steps"),
-                                          ("sampler.cfg_interval=[0.6,0.2]", "sampler.cfg_interval")])
+                                          ("sampler.cfg_interval=[0.6,0.2]", "sampler.cfg_interval"),
+                                          ("guidance.fill_hidden=-1", "guidance.fill_hidden"),
+                                          ("guidance.fill_enclosure=7", "guidance.fill_enclosure"),
+                                          ("guidance.fill_min_views=0", "guidance.fill_min_views")])
 def test_bad_values_fail_naming_the_key(override, key):
     cfg = compose_config([override])
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):

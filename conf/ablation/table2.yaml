@@ -13,10 +13,12 @@ table2:
   lambda_scale: 1.0        # multiplies the paper's lambda_g (1, then 4)
   through_network: true
   final_steps: 0
+  fill_hidden: 0.0         # the paper decodes its sample as it is (no hidden-cavity filling)
 guidance:
   likelihood: ${table2.likelihood}
   through_network: ${table2.through_network}
   final_steps: ${table2.final_steps}
+  fill_hidden: ${table2.fill_hidden}
 tracking:
   experiment: table2
   sweep_name: table2

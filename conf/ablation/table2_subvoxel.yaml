@@ -13,10 +13,12 @@ table2:
   lambda_scale: 512.0
   through_network: false
   final_steps: 20
+  fill_hidden: 0.0         # the paper's rows: no hidden-cavity filling
 guidance:
   likelihood: ${table2.likelihood}
   through_network: ${table2.through_network}
   final_steps: ${table2.final_steps}
+  fill_hidden: ${table2.fill_hidden}
 tracking:
   experiment: table2_subvoxel
   sweep_name: table2_subvoxel

@@ -2,7 +2,7 @@
 _target_: stages.datasets.loaders.Synthetic30
 name: synthetic30
 root: null            # unused: objects are generated
-num_objects: 30       # first N of the 30
+num_objects: null     # first N of the 30 (null: all, or all of dataset.objects)
 base_seed: 0          # seed stream: 0 the evaluation objects, 1 the validation objects (never overlaps training seeds)
 mesh_resolution: 96   # marching-cubes resolution of the ground-truth meshes
 extent: 0.9           # largest bounding-box side in the canonical cube [-0.5, 0.5]^3

@@ -94,7 +94,7 @@ class Rays:
         return self.background_dirs is not None and self.background_dirs.shape[0] > 0
 
 
-def _flat_cells(points: torch.Tensor, resolution: int) -> torch.Tensor:
+def flat_cells(points: torch.Tensor, resolution: int) -> torch.Tensor:
     """Flat index of the cell of a resolution^3 lattice holding each point (clamped into it)."""
     ijk = torch.floor((points + 0.5) * resolution).clamp_(0, resolution - 1).long()
     return (ijk[:, 0] * resolution + ijk[:, 1]) * resolution + ijk[:, 2]
@@ -143,13 +143,13 @@ class VoxelLikelihood:
         contradict the likelihood (its surface voxel empty, or a free voxel occupied)?"""
         resolution = occupancy.shape[-1]
         occ = occupancy.reshape(-1).double()
-        surface = _flat_cells(rays.points, resolution)
+        surface = flat_cells(rays.points, resolution)
         ends, last = rays.points, surface
         if self.free_margin > 0:
             seg = rays.points - rays.origins
             length = seg.norm(dim=1, keepdim=True)
             ends = rays.origins + seg * ((length - self.free_margin / resolution).clamp_min(0) / length.clamp_min(1e-12))
-            last = torch.where((ends.abs() <= 0.5).all(dim=1), _flat_cells(ends, resolution), -1)
+            last = torch.where((ends.abs() <= 0.5).all(dim=1), flat_cells(ends, resolution), -1)
         _, per_ray = traverse_segments(rays.origins, ends, resolution, last, occ)
         bad = (occ[surface] == 0) | (per_ray > 0)
         if rays.has_background and self.background:
@@ -223,7 +223,7 @@ class SubvoxelLikelihood:
         """Free-crossing counts on the lattice (segments up to their point's cell, then
         background half-lines), how many background rays cross the cube, and with ``field``
         each ray's sum of it (surface rays, then background rays)."""
-        free, per_ray = traverse_segments(rays.origins, rays.points, lattice, _flat_cells(rays.points, lattice), field)
+        free, per_ray = traverse_segments(rays.origins, rays.points, lattice, flat_cells(rays.points, lattice), field)
         if not self._uses_background(rays):
             return free, 0, per_ray
         bg_free, n_bg, bg_per_ray = traverse_halflines(rays.background_origins, rays.background_dirs, lattice, field)
@@ -232,7 +232,7 @@ class SubvoxelLikelihood:
     def observe(self, rays: Rays, resolution: int) -> RayObservations:
         """Occupancy and band-masked free counts on the (upsample * R)^3 lattice."""
         lattice = self.upsample * resolution
-        hits = torch.bincount(_flat_cells(self._probe_points(rays, resolution), lattice),
+        hits = torch.bincount(flat_cells(self._probe_points(rays, resolution), lattice),
                               minlength=lattice ** 3).double()
         free, n_bg, _ = self._free_crossings(rays, lattice)
         free = free.double() * self._free_mask(rays, free, lattice, resolution) / self.upsample
@@ -249,7 +249,7 @@ class SubvoxelLikelihood:
         free, _, _ = self._free_crossings(rays, lattice)
         field = inside.double() * self._free_mask(rays, free, lattice, resolution)
         _, _, per_ray = self._free_crossings(rays, lattice, field)
-        probe_inside = inside[_flat_cells(self._probe_points(rays, resolution), lattice)]
+        probe_inside = inside[flat_cells(self._probe_points(rays, resolution), lattice)]
         if self._uses_background(rays):
             probe_inside = torch.cat([probe_inside, torch.ones(rays.background_dirs.shape[0], dtype=torch.bool)])
         return ~probe_inside | (per_ray > 0)

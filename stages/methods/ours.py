@@ -19,6 +19,15 @@ from stages.methods.prior import Prior
 from stages.observations import RaySet
 
 
+DECODE_GUIDANCE_KEYS = ("fill_hidden", "fill_enclosure", "fill_min_views")
+"""Guidance settings only the decode stage reads (a sweep over them reuses the samples)."""
+
+
+def guidance_reads(cfg: DictConfig) -> tuple[str, ...]:
+    """The guidance settings a guided sample depends on: the whole group but the decode's keys."""
+    return tuple(f"guidance.{key}" for key in cfg.guidance if key not in DECODE_GUIDANCE_KEYS)
+
+
 def likelihood_of(g: DictConfig):
     """The configured likelihood component (``guidance.likelihoods[guidance.likelihood]``)."""
     return instantiate(g.likelihoods[g.likelihood])
@@ -66,8 +75,8 @@ class Guided:
     uses_likelihood: ClassVar[bool] = True
 
     def reads(self, cfg: DictConfig) -> tuple[str, ...]:
-        """The unguided method's reads and every guidance setting."""
-        return (*super().reads(cfg), "guidance")
+        """The unguided method's reads and every guidance setting of the sample."""
+        return (*super().reads(cfg), *guidance_reads(cfg))
 
     def sample(self, backbone: Backbone, objects: list[ObjectInputs], cfg: DictConfig,
                progress: bool = True) -> tuple[torch.Tensor, list[dict]]:

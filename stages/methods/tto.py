@@ -10,7 +10,7 @@ from omegaconf import DictConfig
 
 from stages.backbones.base import Backbone
 from stages.inputs import ObjectInputs
-from stages.methods.ours import energy_of
+from stages.methods.ours import energy_of, guidance_reads
 from stages.methods.prior import Prior
 
 
@@ -40,7 +40,7 @@ class TTO(Prior):
 
     def reads(self, cfg: DictConfig) -> tuple[str, ...]:
         """The prior's reads, the level, user files and the guidance (its energy)."""
-        return (*super().reads(cfg), "guidance")
+        return (*super().reads(cfg), *guidance_reads(cfg))
 
     def sample(self, backbone: Backbone, objects: list[ObjectInputs], cfg: DictConfig,
                progress: bool = True) -> tuple[torch.Tensor, list[dict]]:

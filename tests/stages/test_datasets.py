@@ -128,6 +128,17 @@ def test_source_fingerprint_changes_with_the_file(tmp_path):
     assert mesh_folder(tmp_path)[0].entry != before
 
 
+def test_naming_objects_is_enough_to_select_them():
+    from hydra.utils import instantiate
+
+    cfg = compose_config(["dataset.mesh_resolution=16"])
+    everything = instantiate(cfg.dataset).load()
+    assert len(everything) == 30
+    chosen = [everything[25].object_id, everything[3].object_id]
+    cfg = compose_config(["dataset.mesh_resolution=16", f"dataset.objects=[{chosen[0]},{chosen[1]}]"])
+    assert [s.object_id for s in instantiate(cfg.dataset).load()] == sorted(chosen)
+
+
 def test_synthetic30_bounds():
     assert len(synthetic30(30)) == 30
     with pytest.raises(ValueError, match="num_objects"):

@@ -1,0 +1,118 @@
+"""Hidden cavities: free space of a guided sample that no ray saw and that the observations enclose.
+
+The ray likelihood constrains only what the rays crossed and where they stopped; space behind
+every observed surface is left to the prior. A prior that has learnt hollow kinds (cups, mugs,
+bowls) can therefore keep a closed cavity inside a shape whose outside the observations fix,
+and its inner wall counts as surface for every metric that samples the mesh. A voxel belongs
+to a *hidden cavity* when
+
+- the sample calls it free (logit <= threshold),
+- no observed ray crossed it (neither a surface ray before its surface voxel nor a
+  background half-line),
+- its free, unseen component does not reach the grid's boundary (at one view the space
+  behind the object is unseen too, but it stays open to the boundary, so it is kept),
+- it lies at least ``depth`` voxels (Euclidean, voxel centres) from every seen-free voxel, so
+  the unseen rim of a cavity that the rays did look into (a mug's inner corners) is kept, and
+- the sample's own occupancy bounds it in at least ``enclosure`` of the six axis directions:
+  walking from the voxel along the direction, the first voxel that is not unseen free space
+  is occupied (not seen free, not off the grid). A closed cavity is bounded on every side; the
+  unseen pocket under a chair's seat is bounded only from above, and is kept.
+
+It applies only when the rays come from at least ``min_views`` distinct origins (camera
+centres): the argument is the visual hull's, which needs views around the object; from one
+view a shelf's compartments, open away from the camera, would read as cavities.
+
+Filling sets those voxels occupied. It never touches a voxel a ray saw, so it cannot
+contradict an observation. The defaults were chosen on validation objects (docs/guidance.md).
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.ndimage as ndimage
+import torch
+
+from stages.guidance.likelihoods import Rays, flat_cells
+from stages.guidance.ray_likelihood import traverse_halflines, traverse_segments
+
+FILL_MARGIN = 5.0
+"""Filled voxels get the logit ``threshold + FILL_MARGIN`` (well inside the level set)."""
+
+
+def seen_free(rays: Rays, resolution: int) -> np.ndarray:
+    """Bool (R, R, R): voxels some observed ray crossed as free space (surface rays up to, not
+    including, their surface voxel; background half-lines everywhere they cross the cube)."""
+    crossed, _ = traverse_segments(rays.origins, rays.points, resolution, flat_cells(rays.points, resolution))
+    if rays.has_background:
+        background, _, _ = traverse_halflines(rays.background_origins, rays.background_dirs, resolution)
+        crossed = crossed + background
+    return (crossed > 0).reshape((resolution,) * 3).numpy()
+
+
+def _touches_boundary(labels: np.ndarray) -> np.ndarray:
+    """The component labels present on the grid's six faces."""
+    faces = [labels[0], labels[-1], labels[:, 0], labels[:, -1], labels[:, :, 0], labels[:, :, -1]]
+    return np.unique(np.concatenate([f.ravel() for f in faces]))
+
+
+def _bounded_along(occupied: np.ndarray, seen: np.ndarray, axis: int, reverse: bool) -> np.ndarray:
+    """Per voxel: walking along ``axis`` (towards lower indices when ``reverse``), is the first
+    voxel after it that is neither free-and-unseen occupied?"""
+    occ, vis = np.moveaxis(occupied, axis, 0), np.moveaxis(seen & ~occupied, axis, 0)
+    order = range(occ.shape[0]) if reverse else range(occ.shape[0] - 1, -1, -1)
+    bounded = np.zeros(occ.shape, bool)
+    blocker_is_occupied = np.zeros(occ.shape[1:], bool)
+    for i in order:
+        bounded[i] = blocker_is_occupied
+        blocker_is_occupied = np.where(occ[i], True, np.where(vis[i], False, blocker_is_occupied))
+    return np.moveaxis(bounded, 0, axis)
+
+
+def enclosing_directions(occupied: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    """Int (R, R, R): in how many of the six axis directions the occupancy bounds each voxel
+    (module docstring; off the grid counts as open)."""
+    return sum(_bounded_along(occupied, seen, axis, reverse).astype(np.int8)
+               for axis in range(3) for reverse in (False, True))
+
+
+def hidden_cavities(logits: np.ndarray, seen: np.ndarray, threshold: float, depth: float,
+                    enclosure: int) -> np.ndarray:
+    """Bool (R, R, R): the free voxels of ``logits`` in hidden cavities (module docstring) given
+    the seen-free voxels ``seen``."""
+    if logits.shape != seen.shape:
+        raise ValueError(f"logits {logits.shape} and seen-free mask {seen.shape} differ in shape")
+    occupied = logits > threshold
+    unseen_free = ~occupied & ~seen
+    labels, _ = ndimage.label(unseen_free)
+    enclosed = unseen_free & ~np.isin(labels, _touches_boundary(labels))
+    if not enclosed.any():
+        return enclosed
+    distance = ndimage.distance_transform_edt(~seen) if seen.any() else np.full(seen.shape, np.inf)
+    return enclosed & (distance >= depth) & (enclosing_directions(occupied, seen) >= enclosure)
+
+
+def viewpoints(rays: Rays) -> int:
+    """How many distinct origins (camera centres) the observed rays start from."""
+    origins = [rays.origins] + ([rays.background_origins] if rays.has_background else [])
+    return int(torch.unique(torch.cat(origins), dim=0).shape[0])
+
+
+def fill_hidden(logits: np.ndarray, rays: Rays, threshold: float, depth: float, enclosure: int,
+                min_views: int) -> tuple[np.ndarray, int]:
+    """``logits`` (R, R, R) with its hidden cavities filled (set to threshold + FILL_MARGIN), and
+    how many voxels were filled. ``depth`` <= 0, or rays from fewer than ``min_views``
+    origins, return the logits unchanged."""
+    if not 0 <= enclosure <= 6:
+        raise ValueError(f"enclosure counts axis directions: 0 to 6, got {enclosure}")
+    if depth <= 0 or viewpoints(rays) < min_views:
+        return logits, 0
+    cavities = hidden_cavities(logits, seen_free(rays, logits.shape[0]), threshold, depth, enclosure)
+    filled = logits.copy()
+    filled[cavities] = np.float32(threshold + FILL_MARGIN)
+    return filled, int(cavities.sum())
+
+
+def filled_batch(logits: torch.Tensor, rays: list[Rays], threshold: float, depth: float, enclosure: int,
+                 min_views: int) -> tuple[np.ndarray, list[int]]:
+    """:func:`fill_hidden` of every object of a batch (B, R, R, R)."""
+    results = [fill_hidden(lg, r, threshold, depth, enclosure, min_views) for lg, r in zip(logits.numpy(), rays)]
+    return np.stack([r[0] for r in results]), [r[1] for r in results]
