@@ -30,7 +30,7 @@ from omegaconf import DictConfig
 
 from pipeline.stage import Stage
 from stages.datasets.meshing import outward
-from stages.guidance.hidden import filled_batch
+from stages.guidance.hidden import fill_hidden
 from stages.inputs import level_rays
 from stages.methods.ours import likelihood_rays
 from stages.rendering.cameras import Camera, project
@@ -113,21 +113,25 @@ def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
     cfg, backbone = ctx.cfg, ctx.backbone
     latents = torch.from_numpy(np.stack([s.latent for s in upstream["sample"]]))
     with torch.no_grad():
-        logits = backbone.decode_logits(latents.to(backbone.device)).cpu()
+        logits = backbone.decode_logits(latents.to(backbone.device)).cpu().numpy()
     views_list = upstream["render_observations"]
     if fills_hidden(cfg):
-        rays = [likelihood_rays(level_rays(cfg, spec.object_id, views, noise_seed(cfg.seed, spec.object_id)))
-                for spec, views in zip(objects, views_list)]
-        logits, filled = filled_batch(logits, rays, cfg.decode.threshold, cfg.guidance.fill_hidden,
-                                       cfg.guidance.fill_enclosure, cfg.guidance.fill_min_views)
-        for out, count in zip(out_dirs, filled):
-            (out / FILL_FILE).write_text(json.dumps({"filled_voxels": count}))
-    else:
-        logits = logits.numpy()
+        logits = np.stack([_filled(cfg, spec, views, lg, out) for spec, views, lg, out
+                           in zip(objects, views_list, logits, out_dirs)])
     for lg, sample, views, out in zip(logits, upstream["sample"], views_list, out_dirs):
         used = range(sample.views_used)
         write_entry(out, lg, cfg.decode.threshold, cfg.decode.upsample, [views.rgb[i] for i in used],
                     [views.cameras[i] for i in used])
+
+
+def _filled(cfg: DictConfig, spec, views, logits: np.ndarray, out: Path) -> np.ndarray:
+    """One object's logits with its hidden cavities filled, the count written beside them; its rays
+    are built here, one object at a time (a batch of them at five views is about 400 MB)."""
+    rays = likelihood_rays(level_rays(cfg, spec.object_id, views, noise_seed(cfg.seed, spec.object_id)))
+    g = cfg.guidance
+    filled, count = fill_hidden(logits, rays, cfg.decode.threshold, g.fill_hidden, g.fill_enclosure, g.fill_min_views)
+    (out / FILL_FILE).write_text(json.dumps({"filled_voxels": count}))
+    return filled
 
 
 def write_entry(out: Path, logits: np.ndarray, threshold: float, upsample: int, rgbs: list[np.ndarray],

@@ -109,10 +109,3 @@ def fill_hidden(logits: np.ndarray, rays: Rays, threshold: float, depth: float, 
     filled = logits.copy()
     filled[cavities] = np.float32(threshold + FILL_MARGIN)
     return filled, int(cavities.sum())
-
-
-def filled_batch(logits: torch.Tensor, rays: list[Rays], threshold: float, depth: float, enclosure: int,
-                 min_views: int) -> tuple[np.ndarray, list[int]]:
-    """:func:`fill_hidden` of every object of a batch (B, R, R, R)."""
-    results = [fill_hidden(lg, r, threshold, depth, enclosure, min_views) for lg, r in zip(logits.numpy(), rays)]
-    return np.stack([r[0] for r in results]), [r[1] for r in results]

@@ -6,7 +6,6 @@ import itertools
 
 import numpy as np
 import pytest
-import torch
 
 from stages.guidance.hidden import (enclosing_directions, fill_hidden, hidden_cavities, seen_free, viewpoints)
 from stages.guidance.likelihoods import Rays
@@ -146,13 +145,3 @@ def test_decode_fills_only_for_guided_methods_and_sweeps_reuse_samples():
     for method in ("ours", "tto"):
         reads = stage_of(sample, compose_config([f"method={method}"])).reads
         assert "guidance.lambda_g" in reads and not any(key.startswith("guidance.fill") for key in reads)
-
-
-def test_filled_batch_keeps_the_batch_order():
-    from stages.guidance.hidden import filled_batch
-
-    logits, interior = _hollow_box()
-    rays = _rays_to_box(AROUND)
-    batch, counts = filled_batch(torch.from_numpy(np.stack([logits, -np.abs(logits)])), [rays, rays], 0.0, 2.0, 5, 3)
-    assert counts[0] == interior.sum() and batch.shape == (2, R, R, R)
-    assert np.array_equal(batch[1][~interior], -np.abs(logits)[~interior])
