@@ -39,3 +39,29 @@ def check_address_space(minimum_gib: float = MIN_ADDRESS_SPACE_GIB) -> None:
               f"{minimum_gib} GiB of address space (torch and open3d reserve it at import). Raise it, e.g. "
               "`ulimit -v unlimited`, and run again.", file=sys.stderr)
         raise SystemExit(2)
+
+
+HEAP_MMAP_THRESHOLD_BYTES = 16 * 2**20
+"""Allocations at least this large get their own mapping, returned to the system when freed."""
+
+
+def bound_heap_retention(threshold: int = HEAP_MMAP_THRESHOLD_BYTES) -> bool:
+    """Fix glibc's mmap threshold at ``threshold`` bytes; returns whether it was set.
+
+    glibc raises the threshold after each large free (up to 32 MB), so the batch-sized
+    tensors of a sampling step (a batch of 30 at 64^3 is 31 MB) are then carved from the heap
+    and kept there after they are freed: the default run's peak memory was 230 MB higher for
+    it, at the same speed (measured on the sample stage). Nothing happens off glibc or when
+    the user set MALLOC_MMAP_THRESHOLD_ themselves. The `pipeline` package calls it on import.
+    """
+    import ctypes
+    import os
+
+    if "MALLOC_MMAP_THRESHOLD_" in os.environ:
+        return False
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return False
+    m_mmap_threshold = -3
+    return bool(libc.mallopt(m_mmap_threshold, int(threshold)))

@@ -39,7 +39,9 @@ ArrayLike = np.ndarray | torch.Tensor
 REDUCTIONS = ("sum", "mean", "per_ray")
 TERMS = ("both", "occupancy", "free")
 DENSE_FRACTION = 0.1
-"""Above this fraction of active voxels, batched observations also keep dense count grids."""
+"""Above this fraction of active voxels, batched observations keep dense count grids instead of
+the active voxels' lists."""
+LAYOUTS = ("auto", "dense", "sparse")
 TIE_TOL = 1e-9
 """Ray-parameter tolerance of the traversal (t runs over [0, 1] along a surface segment,
 over world length along a background ray): plane crossings closer than this are one
@@ -441,18 +443,20 @@ class RayObservations:
 class BatchedRayObservations:
     """Different observations for each of B batch elements, flattened for one gather.
 
-    Entry e says: batch element batch_index[e] has hit_counts hits[e] and free counts
-    free[e] at flat voxel voxel_index[e]. Per-element normalisers (total hits, total
-    free, rays + background rays) are kept as (B,) float tensors for the reductions.
-    When more than DENSE_FRACTION of the grid is active, the counts are also kept dense,
-    (B, R^3): the energy is then computed with elementwise operations over the whole grid,
-    several times faster than a gather and scatter of most of it, with the same gradient.
+    Sparse layout: entry e says that batch element batch_index[e] has hit_counts hits[e] and
+    free counts free[e] at flat voxel voxel_index[e]. Dense layout (dense_hits, dense_free;
+    the sparse fields are then None): the counts as (B, R^3) grids, used when more than
+    DENSE_FRACTION of the grid is active: the energy is then computed with elementwise
+    operations over the whole grid, several times faster than a gather and scatter of most
+    of it, with the same gradient, and in less memory (a batch of 30 objects at five views:
+    60 MB against 154 MB of lists). Per-element normalisers (total hits, total free, rays +
+    background rays) are kept as (B,) float tensors for the reductions.
     """
 
-    batch_index: torch.Tensor
-    voxel_index: torch.Tensor
-    hits: torch.Tensor
-    free: torch.Tensor
+    batch_index: torch.Tensor | None
+    voxel_index: torch.Tensor | None
+    hits: torch.Tensor | None
+    free: torch.Tensor | None
     total_hits: torch.Tensor
     total_free: torch.Tensor
     total_rays: torch.Tensor
@@ -466,32 +470,36 @@ class BatchedRayObservations:
         return self.total_rays.shape[0]
 
     @classmethod
-    def from_list(cls, observations: Sequence[RayObservations]) -> "BatchedRayObservations":
-        """Stack one RayObservations per batch element (all with the same resolution)."""
+    def from_list(cls, observations: Sequence[RayObservations], layout: str = "auto") -> "BatchedRayObservations":
+        """Stack one RayObservations per batch element (all with the same resolution), in the
+        dense or sparse layout (``layout="auto"``: dense above DENSE_FRACTION active voxels)."""
         if not observations:
             raise ValueError("from_list needs at least one RayObservations")
+        if layout not in LAYOUTS:
+            raise ValueError(f"unknown layout {layout!r}; valid: {', '.join(LAYOUTS)}")
         resolutions = sorted({o.resolution for o in observations})
         if len(resolutions) > 1:
             raise ValueError(f"cannot batch observations of different resolutions {resolutions}")
         device = observations[0].active_index.device
-        batch = torch.cat([torch.full_like(o.active_index, b).to(device) for b, o in enumerate(observations)])
-
-        def stacked(field: str) -> torch.Tensor:
-            return torch.cat([getattr(o, field).to(device) for o in observations])
+        active = sum(o.active_index.numel() for o in observations)
+        dense = layout == "dense" or (layout == "auto" and active > DENSE_FRACTION * len(observations) * resolutions[0] ** 3)
 
         def per_element(values: list[float]) -> torch.Tensor:
             return torch.tensor(values, dtype=torch.float32, device=device)
 
-        dense = batch.numel() > DENSE_FRACTION * len(observations) * resolutions[0] ** 3
+        totals = (per_element([o.total_hits for o in observations]), per_element([o.total_free for o in observations]),
+                  per_element([o.num_rays + o.num_background for o in observations]), resolutions[0])
+        if dense:
+            def grid(field: str) -> torch.Tensor:
+                return torch.stack([getattr(o, field).reshape(-1).to(device, torch.float32) for o in observations])
 
-        def grid(field: str) -> torch.Tensor | None:
-            return torch.stack([getattr(o, field).reshape(-1).to(device) for o in observations]) if dense else None
+            return cls(None, None, None, None, *totals, grid("hit_counts"), grid("free_counts"))
 
-        return cls(batch, stacked("active_index"), stacked("active_hits"), stacked("active_free"),
-                   per_element([o.total_hits for o in observations]),
-                   per_element([o.total_free for o in observations]),
-                   per_element([o.num_rays + o.num_background for o in observations]), resolutions[0],
-                   grid("hit_counts"), grid("free_counts"))
+        def stacked(field: str) -> torch.Tensor:
+            return torch.cat([getattr(o, field).to(device) for o in observations])
+
+        batch = torch.cat([torch.full_like(o.active_index, b).to(device) for b, o in enumerate(observations)])
+        return cls(batch, stacked("active_index"), stacked("active_hits"), stacked("active_free"), *totals)
 
     def to(self, device: torch.device | str) -> "BatchedRayObservations":
         """A copy with all tensors on device."""

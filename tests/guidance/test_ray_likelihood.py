@@ -329,12 +329,11 @@ def test_batched_matches_separate_calls() -> None:
 
 def test_dense_counts_give_the_gather_path_values_and_gradients() -> None:
     """The dense energy (closed-form backward) against the gather over active voxels."""
-    from dataclasses import replace
-
     obs_list = [RayObservations.from_points(*random_rays(60, 20 + b), 8) for b in range(3)]
     dense = BatchedRayObservations.from_list(obs_list)
-    assert dense.dense_hits is not None
-    gather = replace(dense, dense_hits=None, dense_free=None)
+    assert dense.dense_hits is not None and dense.batch_index is None, "auto keeps only the dense grids here"
+    gather = BatchedRayObservations.from_list(obs_list, layout="sparse")
+    assert gather.dense_hits is None and gather.batch_index is not None
     for dtype, tol in ((torch.float64, 1e-12), (torch.float32, 1e-5)):
         logits = (6 * torch.randn(3, 8, 8, 8, generator=torch.Generator().manual_seed(3))).to(dtype)
         weights = torch.tensor([0.3, 1.0, 2.5], dtype=dtype)
@@ -375,3 +374,17 @@ def test_merge_concat_and_to() -> None:
     moved = merged.to("cpu")
     torch.testing.assert_close(moved.active_index, merged.active_index)
     assert moved.resolution == 8 and moved.num_rays == 50
+
+
+def test_batched_layout_follows_the_active_fraction() -> None:
+    """Few active voxels of a large grid stay sparse (no dense grid is built), many go dense;
+    an unknown layout is refused."""
+    few = [RayObservations.from_points(*random_rays(3, 40 + b), 32) for b in range(2)]
+    sparse = BatchedRayObservations.from_list(few)
+    assert sparse.dense_hits is None and sparse.voxel_index.numel() == sum(o.active_index.numel() for o in few)
+    forced = BatchedRayObservations.from_list(few, layout="dense")
+    assert forced.dense_hits.shape == (2, 32 ** 3) and forced.hits is None
+    logits = torch.randn(2, 32, 32, 32, generator=torch.Generator().manual_seed(5))
+    torch.testing.assert_close(ray_nll(logits, sparse, 0.5, "per_ray"), ray_nll(logits, forced, 0.5, "per_ray"))
+    with pytest.raises(ValueError, match="unknown layout"):
+        BatchedRayObservations.from_list(few, layout="packed")

@@ -79,6 +79,22 @@ def test_flow_is_deterministic_and_shaped():
     assert torch.equal(out_a, b(x, t, b.encode_condition(*args)))
 
 
+def test_conditioning_in_chunks_equals_one_forward_per_view():
+    """A batch larger than CONDITION_CHUNK is encoded in chunks; each view's conditioning is
+    the one it gets alone."""
+    from stages.backbones.tiny.backbone import CONDITION_CHUNK
+
+    backbone = TinyBackbone.random(seed=0)
+    views = _views(CONDITION_CHUNK + 3)
+    batched = backbone.condition(views)
+    assert batched.tokens.shape[0] == CONDITION_CHUNK + 3
+    for i in (0, CONDITION_CHUNK - 1, CONDITION_CHUNK, CONDITION_CHUNK + 2):
+        one = backbone.condition(ViewBatch(*(x[i:i + 1] for x in (views.rgb, views.mask, views.pointmap, views.K,
+                                                                  views.world_to_cam))))
+        for name in ("proj", "tokens", "glob"):
+            torch.testing.assert_close(getattr(batched, name)[i:i + 1], getattr(one, name), rtol=1e-5, atol=1e-5)
+
+
 def test_shipped_weights_load_and_sample_one_object_quickly():
     assert DEFAULT_WEIGHTS.is_file() and DEFAULT_WEIGHTS.stat().st_size < 25e6
     start = time.time()

@@ -15,6 +15,8 @@ from stages.backbones.tiny.model import VAE, Conditioning, FlowDiT, TinyConfig
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 DEFAULT_WEIGHTS = WEIGHTS_DIR / "tiny.safetensors"
+CONDITION_CHUNK = 8
+"""Views the image encoder sees per forward (bounds its activation memory; results do not depend on it)."""
 
 
 def save_weights(path: Path, vae: VAE, flow: FlowDiT, latent_mean: torch.Tensor, latent_std: torch.Tensor,
@@ -100,11 +102,21 @@ class TinyBackbone(Backbone):
                          views.pointmap[..., f // 2::f, f // 2::f], K, views.world_to_cam)
 
     def condition(self, views: ViewBatch) -> Conditioning:
-        """Camera-aware conditioning, computed once per sample."""
+        """Camera-aware conditioning, computed once per sample, CONDITION_CHUNK views per
+        forward: the image encoder's full-resolution activations of a batch of 30 views were
+        about 350 MB, and each view's encoding does not depend on the others in its batch."""
         v = self._resize(views)
+        parts = [self._encode(v, start) for start in range(0, v.rgb.shape[0], CONDITION_CHUNK)]
+        return Conditioning(*(torch.cat([getattr(p, name) for p in parts]) for name in ("proj", "tokens", "glob")))
+
+    def _encode(self, v: ViewBatch, start: int) -> Conditioning:
+        """The conditioning of views start .. start + CONDITION_CHUNK - 1."""
+        def part(x: torch.Tensor) -> torch.Tensor:
+            return x[start:start + CONDITION_CHUNK].to(self.device)
+
         with torch.no_grad():
-            return self.flow.encode_condition(v.rgb.to(self.device), v.mask.to(self.device), v.pointmap.to(self.device),
-                                              v.K.to(self.device).float(), v.world_to_cam.to(self.device).float())
+            return self.flow.encode_condition(part(v.rgb), part(v.mask), part(v.pointmap), part(v.K).float(),
+                                              part(v.world_to_cam).float())
 
     def stack_conditions(self, conds: list[Conditioning]) -> Conditioning:
         """Interleave V per-view conditionings into (B * V) in object-major order."""
