@@ -55,6 +55,19 @@ def test_different_images_score_worse(metric):
     assert np.isfinite(result["psnr"]) and result["psnr"] < 30 and result["ssim"] < 0.9
 
 
+def test_channels_last_networks_give_the_plain_layout_value(empty_hub):
+    """The metric runs its network channels-last for speed; the value is the one the
+    package's own contiguous network gives, view by view."""
+    from stlpips_pytorch import stlpips
+
+    pred, gt = images(2, count=3), images(3, count=3)
+    plain = stlpips.LPIPS(net="alex", variant="shift_tolerant", verbose=False).eval()
+    with torch.no_grad():
+        expected = float(plain(to_tensor(pred), to_tensor(gt)).mean())
+    result = PerceptualMetric(net="alex").compare(pred, gt)
+    assert result["stlpips_alex"] == pytest.approx(expected, rel=1e-5)
+
+
 def test_lpips_absent_without_cached_weights(metric, empty_hub):
     assert not metric.lpips_available
     assert str(empty_hub) in metric.lpips_reason and "vgg16-397923af.pth" in metric.lpips_reason
