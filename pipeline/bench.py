@@ -72,7 +72,7 @@ def step_costs(cfg: DictConfig, bb: Backbone, inputs, batch: int, repeats: int) 
     likelihood = likelihood_of(cfg.guidance)
     obs = observe(likelihood, objs, bb)
     energy = ray_energy(bb.decode_logits, obs, cfg.guidance.lambda_f, cfg.guidance.reduction, cfg.guidance.terms,
-                        likelihood.grid_logits)
+                        likelihood.grid_logits, cfg.backbone.energy_chunk)
     guided = guided_velocity(base, energy, guidance_settings(cfg.guidance), GuidanceTrace())
     x = {"shape": torch.stack([o.noise for o in objs]).to(bb.device)}
     t = torch.tensor([0.3], device=bb.device)

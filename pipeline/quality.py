@@ -26,6 +26,7 @@ import numpy as np
 import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
+from tqdm import tqdm
 
 from pipeline import config as _config  # noqa: F401
 from pipeline.cache import write_report
@@ -69,7 +70,9 @@ def reference_rows(experiment: Experiment) -> list[dict]:
     ours = ex.artifacts(ex.graph.node(ex.graph.results[METHOD_PREFIX]).upstream["decode"])
     counted = ex.artifacts(OBSERVATIONS) if OBSERVATIONS in ex.runs else [None] * len(ours)
     rows = []
-    for spec, views, decoded, obs in zip(experiment.objects, ex.artifacts(RENDER), ours, counted):
+    per_object = zip(experiment.objects, ex.artifacts(RENDER), ours, counted)
+    for spec, views, decoded, obs in tqdm(per_object, total=len(ours), desc="reference_rows", unit="object",
+                                          dynamic_ncols=True):
         gt_mesh = load_mesh(views.gt_path)
         gt = torch.from_numpy(occupancy_grid(gt_mesh, backbone.grid_resolution))
         rays = likelihood_rays(level_rays(cfg, spec.object_id, views, noise_seed(cfg.seed, spec.object_id)))
@@ -98,7 +101,7 @@ def shuffled_cd(experiment: Experiment) -> list[float]:
         other.noise = own.noise
     prior = instantiate(method_config(cfg.summary.baseline))
     cds, bs = [], cfg.backbone.batch_size
-    for i in range(0, len(shuffled), bs):
+    for i in tqdm(range(0, len(shuffled), bs), desc="shuffled_prior", unit="batch", dynamic_ncols=True):
         latents, _ = prior.sample(backbone, shuffled[i:i + bs], cfg, progress=False)
         with torch.no_grad():
             logits = backbone.decode_logits(latents.to(backbone.device)).cpu().numpy()

@@ -167,6 +167,8 @@ class BackboneSpec(ABC):
         weights: its checkpoint (a file or a folder; None: the backbone's default).
         device: torch device it runs on.
         batch_size: objects sampled together (never changes a result).
+        energy_chunk: objects per decoder and energy pass of a guided step, each pass's
+            forward and backward together (0: the whole batch; equal to float rounding).
         grid_resolution: side of the occupancy grid its decoder outputs.
         attention_layer: cross-attention layer MV-SAM3D's entropy weights read.
         fingerprint: what cache keys read for the weights (filled in before any work from
@@ -177,6 +179,7 @@ class BackboneSpec(ABC):
     weights: str | None = None
     device: str = "cpu"
     batch_size: int = 1
+    energy_chunk: int = 0
     grid_resolution: int = 32
     attention_layer: int = 0
     fingerprint: str | None = None

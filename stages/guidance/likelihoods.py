@@ -39,11 +39,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from scipy.spatial import cKDTree
 
 from stages.guidance.ray_likelihood import (ArrayLike, RayObservations, paired_rays, traverse_halflines,
                                             traverse_segments)
+from stages.guidance.upsample import upsample_trilinear
 
 GT_LOGIT = 10.0
 """Magnitude of the logits an occupancy grid is given when it is scored as a decoder output."""
@@ -191,8 +191,7 @@ class SubvoxelLikelihood:
         (B, sR, sR, sR); cell j of the lattice has its centre at (j + 0.5) / (sR) - 0.5."""
         if self.upsample == 1:
             return logits
-        return F.interpolate(logits.unsqueeze(1), scale_factor=self.upsample, mode="trilinear",
-                             align_corners=False).squeeze(1)
+        return upsample_trilinear(logits, self.upsample)
 
     def _probe_points(self, rays: Rays, resolution: int) -> torch.Tensor:
         """The points that must be occupied: surface_depth voxels behind each observed point."""

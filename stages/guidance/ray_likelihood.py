@@ -444,13 +444,14 @@ class BatchedRayObservations:
     """Different observations for each of B batch elements, flattened for one gather.
 
     Sparse layout: entry e says that batch element batch_index[e] has hit_counts hits[e] and
-    free counts free[e] at flat voxel voxel_index[e]. Dense layout (dense_hits, dense_free;
-    the sparse fields are then None): the counts as (B, R^3) grids, used when more than
-    DENSE_FRACTION of the grid is active: the energy is then computed with elementwise
+    free counts free[e] at flat voxel voxel_index[e]. Dense layout (the sparse fields are
+    then None), used when more than DENSE_FRACTION of the grid is active: the free counts as
+    a (B, R^3) grid (dense_free), so the free-space term is computed with elementwise
     operations over the whole grid, several times faster than a gather and scatter of most
-    of it, with the same gradient, and in less memory (a batch of 30 objects at five views:
-    60 MB against 154 MB of lists). Per-element normalisers (total hits, total free, rays +
-    background rays) are kept as (B,) float tensors for the reductions.
+    of it; the hits, which lie on the observed surface only (a few percent of the cells), as
+    (B, K) lists padded with zero counts (hit_voxel, hit_count). A batch of 30 objects at five
+    views takes about 35 MB against 154 MB of lists. Per-element normalisers (total hits,
+    total free, rays + background rays) are kept as (B,) float tensors for the reductions.
     """
 
     batch_index: torch.Tensor | None
@@ -461,8 +462,9 @@ class BatchedRayObservations:
     total_free: torch.Tensor
     total_rays: torch.Tensor
     resolution: int
-    dense_hits: torch.Tensor | None = None
     dense_free: torch.Tensor | None = None
+    hit_voxel: torch.Tensor | None = None
+    hit_count: torch.Tensor | None = None
 
     @property
     def batch_size(self) -> int:
@@ -490,10 +492,8 @@ class BatchedRayObservations:
         totals = (per_element([o.total_hits for o in observations]), per_element([o.total_free for o in observations]),
                   per_element([o.num_rays + o.num_background for o in observations]), resolutions[0])
         if dense:
-            def grid(field: str) -> torch.Tensor:
-                return torch.stack([getattr(o, field).reshape(-1).to(device, torch.float32) for o in observations])
-
-            return cls(None, None, None, None, *totals, grid("hit_counts"), grid("free_counts"))
+            free = torch.stack([o.free_counts.reshape(-1).to(device, torch.float32) for o in observations])
+            return cls(None, None, None, None, *totals, free, *_padded_hits(observations, device))
 
         def stacked(field: str) -> torch.Tensor:
             return torch.cat([getattr(o, field).to(device) for o in observations])
@@ -505,9 +505,45 @@ class BatchedRayObservations:
         """A copy with all tensors on device."""
         return _moved(self, device)
 
+    def rows(self, start: int, stop: int) -> "BatchedRayObservations":
+        """The observations of batch elements start, ..., stop - 1, in the same layout."""
+        totals = (self.total_hits[start:stop], self.total_free[start:stop], self.total_rays[start:stop],
+                  self.resolution)
+        if self.dense_free is not None:
+            return BatchedRayObservations(None, None, None, None, *totals, self.dense_free[start:stop],
+                                          self.hit_voxel[start:stop], self.hit_count[start:stop])
+        keep = (self.batch_index >= start) & (self.batch_index < stop)
+        return BatchedRayObservations(self.batch_index[keep] - start, self.voxel_index[keep], self.hits[keep],
+                                      self.free[keep], *totals)
+
+
+def _padded_hits(observations: Sequence[RayObservations], device: torch.device | str
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each element's hit voxels and counts as (B, K) rows, K the largest number of hit
+    voxels, padded with voxel 0 and count 0 (which adds nothing to the energy or its gradient)."""
+    hit = [o.active_hits > 0 for o in observations]
+    width = max(1, max(int(h.sum()) for h in hit))
+    voxel = torch.zeros(len(observations), width, dtype=torch.long, device=device)
+    count = torch.zeros(len(observations), width, dtype=torch.float32, device=device)
+    for row, (o, h) in enumerate(zip(observations, hit)):
+        n = int(h.sum())
+        voxel[row, :n] = o.active_index[h].to(device)
+        count[row, :n] = o.active_hits[h].to(device, torch.float32)
+    return voxel, count
+
 
 AnyObservations = RayObservations | BatchedRayObservations
 Observations = AnyObservations | Sequence[RayObservations]
+
+
+def observation_rows(obs: Observations, start: int, stop: int) -> Observations:
+    """The observations of batch elements start, ..., stop - 1 (one shared RayObservations is
+    every element's)."""
+    if isinstance(obs, RayObservations):
+        return obs
+    if isinstance(obs, BatchedRayObservations):
+        return obs.rows(start, stop)
+    return list(obs)[start:stop]
 
 
 def _check_logits(logits: torch.Tensor, resolution: int) -> None:
@@ -539,33 +575,36 @@ def _normalisers(obs: AnyObservations, reduction: str,
 
 
 class DenseRayNLL(torch.autograd.Function):
-    """Both ray NLL sums over whole count grids in few elementwise passes, each (B,).
+    """Both ray NLL sums of the dense layout in few passes over the grid, each (B,).
 
-    occupancy = -sum hits * log sigmoid(l) = sum hits * softplus(-l) and free = -sum free *
-    log sigmoid(-l) = sum free * softplus(l) (softplus costs half of logsigmoid on CPU), summed
-    pairwise as torch.sum does (a batched dot product accumulates 10^5 terms to 1e-4 relative
-    error), without keeping the graph of either. The backward is the closed form
-    d occupancy / dl = -hits * (1 - sigmoid(l)), d free / dl = free * sigmoid(l), from the
-    sigmoid saved by the forward: the guided step's energy costs a fraction of what autograd
-    through the same expression costs, with gradients equal to float rounding.
+    free = -sum free * log sigmoid(-l) = sum free * softplus(l) elementwise over the whole
+    grid (softplus costs half of logsigmoid on CPU), summed pairwise as torch.sum does (a
+    batched dot product accumulates 10^5 terms to 1e-4 relative error); occupancy = sum hits *
+    softplus(-l) over the (B, K) hit lists only. Neither graph is kept: the backward is the
+    closed form d free / dl = free * sigmoid(l) over the grid and d occupancy / dl = -hits *
+    (1 - sigmoid(l)) scattered at the hit voxels, from the sigmoid saved by the forward. The
+    guided step's energy costs a fraction of what autograd through the same expression costs,
+    with gradients equal to float rounding.
     """
 
     @staticmethod
-    def forward(ctx, logits: torch.Tensor, hits: torch.Tensor, free: torch.Tensor
+    def forward(ctx, logits: torch.Tensor, free: torch.Tensor, hit_voxel: torch.Tensor, hit_count: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, N) logits and count grids -> (occupancy, free) sums, each (B,)."""
-        occupancy = (hits * F.softplus(-logits)).sum(dim=1)
+        """(B, N) logits and free counts, (B, K) hit voxels and counts -> (occupancy, free) sums."""
+        occupancy = (hit_count * F.softplus(-logits.gather(1, hit_voxel))).sum(dim=1)
         free_term = (free * F.softplus(logits)).sum(dim=1)
-        ctx.save_for_backward(torch.sigmoid(logits), hits, free)
+        ctx.save_for_backward(torch.sigmoid(logits), free, hit_voxel, hit_count)
         return occupancy, free_term
 
     @staticmethod
     def backward(ctx, grad_occupancy: torch.Tensor, grad_free: torch.Tensor
-                 ) -> tuple[torch.Tensor, None, None]:
-        """sigmoid * (g_occ hits + g_free free) - g_occ hits; the counts get no gradient."""
-        p, hits, free = ctx.saved_tensors
-        weighted_hits = hits * grad_occupancy[:, None]
-        return p * torch.addcmul(weighted_hits, free, grad_free[:, None]) - weighted_hits, None, None
+                 ) -> tuple[torch.Tensor, None, None, None]:
+        """free * g_free * sigmoid over the grid, plus g_occ * hits * (sigmoid - 1) at the hit
+        voxels; the counts get no gradient."""
+        p, free, hit_voxel, hit_count = ctx.saved_tensors
+        grad = (free * grad_free[:, None]).mul_(p)
+        at_hits = (p.gather(1, hit_voxel) - 1).mul_(hit_count).mul_(grad_occupancy[:, None])
+        return grad.scatter_add_(1, hit_voxel, at_hits), None, None, None
 
 
 def ray_nll_terms(logits: torch.Tensor, obs: Observations, reduction: str = "sum") -> dict[str, torch.Tensor]:
@@ -593,8 +632,9 @@ def ray_nll_terms(logits: torch.Tensor, obs: Observations, reduction: str = "sum
         if obs.batch_size != logits.shape[0]:
             raise ValueError(f"batched observations have B={obs.batch_size} "
                              f"but logits have B={logits.shape[0]}")
-        if obs.dense_hits is not None:
-            occupancy, free_term = DenseRayNLL.apply(flat, obs.dense_hits.to(logits), obs.dense_free.to(logits))
+        if obs.dense_free is not None:
+            occupancy, free_term = DenseRayNLL.apply(flat, obs.dense_free.to(logits), obs.hit_voxel.to(logits.device),
+                                                     obs.hit_count.to(logits))
         else:
             batch, voxel = obs.batch_index.to(logits.device), obs.voxel_index.to(logits.device)
             values = flat[batch, voxel]

@@ -17,7 +17,7 @@ from typing import Callable
 
 import torch
 
-from stages.guidance.ray_likelihood import ray_nll_terms
+from stages.guidance.ray_likelihood import observation_rows, ray_nll_terms
 from stages.backbones.base import Latent
 from stages.methods.sampler import VelocityFn, clean_estimate
 
@@ -67,17 +67,66 @@ class GuidanceTrace:
 
 
 def ray_energy(decode: Callable[[torch.Tensor], torch.Tensor], obs, lambda_f: float, reduction: str,
-               terms: str, grid_logits: Callable[[torch.Tensor], torch.Tensor] = lambda logits: logits) -> EnergyFn:
+               terms: str, grid_logits: Callable[[torch.Tensor], torch.Tensor] = lambda logits: logits,
+               chunk: int = 0) -> EnergyFn:
     """J(x1) = occupancy + lambda_f * free-space term of ray_nll on the decoded logits (per
-    sample), read on the likelihood's grid (``grid_logits``: the decoder's own grid by default)."""
+    sample), read on the likelihood's grid (``grid_logits``: the decoder's own grid by default).
 
-    def energy(x1: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        parts = ray_nll_terms(grid_logits(decode(x1)), obs, reduction=reduction)
+    With ``chunk`` > 0 the decoder and the energy run ``chunk`` objects at a time, each chunk's
+    forward and backward together while its grids are still in the CPU's caches, and the
+    gradient reaches the caller through one autograd node (:class:`_ChunkedEnergy`): a guided
+    step at batch 30 was 10-25 % faster in chunks of 8 than in one pass on a 2-core CPU
+    (docs/benchmarks.md), with values and gradients equal to float rounding. 0: one pass.
+    """
+    def whole(x1: torch.Tensor, part) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        parts = ray_nll_terms(grid_logits(decode(x1)), part, reduction=reduction)
         occ, free = parts["occupancy"], parts["free"]
         total = {"occupancy": occ, "free": lambda_f * free, "both": occ + lambda_f * free}[terms]
         return total, {"occupancy": occ.detach(), "free": free.detach()}
 
-    return energy
+    if chunk <= 0:
+        return lambda x1: whole(x1, obs)
+    parts: dict[tuple[int, int], object] = {}
+
+    def chunked(x1: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        bounds = [(start, min(start + chunk, x1.shape[0])) for start in range(0, x1.shape[0], chunk)]
+        for bound in bounds:
+            parts.setdefault(bound, observation_rows(obs, *bound))
+        total, occ, free = _ChunkedEnergy.apply(x1, lambda x, bound: whole(x, parts[bound]), bounds)
+        return total, {"occupancy": occ, "free": free}
+
+    return chunked
+
+
+class _ChunkedEnergy(torch.autograd.Function):
+    """An energy computed chunk by chunk together with its gradient, which the backward
+    replays (scaled by the incoming gradient): the caller's autograd sees one node."""
+
+    @staticmethod
+    def forward(ctx, x1: torch.Tensor, energy_of_chunk, bounds: list[tuple[int, int]]
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(total, occupancy, free) per sample; each chunk's gradient is kept for the backward."""
+        totals, grads, occupancy, free = [], [], [], []
+        for bound in bounds:
+            with torch.enable_grad():
+                x = x1[bound[0]:bound[1]].detach().requires_grad_(True)
+                total, parts = energy_of_chunk(x, bound)
+                grad, = torch.autograd.grad(total.sum(), x)
+            totals.append(total.detach())
+            grads.append(grad)
+            occupancy.append(parts["occupancy"])
+            free.append(parts["free"])
+        ctx.save_for_backward(torch.cat(grads))
+        occupancy, free = torch.cat(occupancy), torch.cat(free)
+        ctx.mark_non_differentiable(occupancy, free)
+        return torch.cat(totals), occupancy, free
+
+    @staticmethod
+    def backward(ctx, grad_total: torch.Tensor, _occupancy: torch.Tensor, _free: torch.Tensor
+                 ) -> tuple[torch.Tensor, None, None]:
+        """The saved gradient scaled per sample by the total's incoming gradient."""
+        grad, = ctx.saved_tensors
+        return grad * grad_total.reshape(-1, *([1] * (grad.dim() - 1))), None, None
 
 
 def guided_velocity(base: VelocityFn, energy_fn: EnergyFn, settings: GuidanceSettings,

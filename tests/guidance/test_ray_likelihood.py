@@ -331,9 +331,11 @@ def test_dense_counts_give_the_gather_path_values_and_gradients() -> None:
     """The dense energy (closed-form backward) against the gather over active voxels."""
     obs_list = [RayObservations.from_points(*random_rays(60, 20 + b), 8) for b in range(3)]
     dense = BatchedRayObservations.from_list(obs_list)
-    assert dense.dense_hits is not None and dense.batch_index is None, "auto keeps only the dense grids here"
+    assert dense.dense_free is not None and dense.batch_index is None, "auto keeps only the dense layout here"
+    hit_rows = [int((o.active_hits > 0).sum()) for o in obs_list]
+    assert dense.hit_voxel.shape == (3, max(hit_rows)), "hits are padded lists, one row per element"
     gather = BatchedRayObservations.from_list(obs_list, layout="sparse")
-    assert gather.dense_hits is None and gather.batch_index is not None
+    assert gather.dense_free is None and gather.batch_index is not None
     for dtype, tol in ((torch.float64, 1e-12), (torch.float32, 1e-5)):
         logits = (6 * torch.randn(3, 8, 8, 8, generator=torch.Generator().manual_seed(3))).to(dtype)
         weights = torch.tensor([0.3, 1.0, 2.5], dtype=dtype)
@@ -381,9 +383,9 @@ def test_batched_layout_follows_the_active_fraction() -> None:
     an unknown layout is refused."""
     few = [RayObservations.from_points(*random_rays(3, 40 + b), 32) for b in range(2)]
     sparse = BatchedRayObservations.from_list(few)
-    assert sparse.dense_hits is None and sparse.voxel_index.numel() == sum(o.active_index.numel() for o in few)
+    assert sparse.dense_free is None and sparse.voxel_index.numel() == sum(o.active_index.numel() for o in few)
     forced = BatchedRayObservations.from_list(few, layout="dense")
-    assert forced.dense_hits.shape == (2, 32 ** 3) and forced.hits is None
+    assert forced.dense_free.shape == (2, 32 ** 3) and forced.hits is None
     logits = torch.randn(2, 32, 32, 32, generator=torch.Generator().manual_seed(5))
     torch.testing.assert_close(ray_nll(logits, sparse, 0.5, "per_ray"), ray_nll(logits, forced, 0.5, "per_ray"))
     with pytest.raises(ValueError, match="unknown layout"):

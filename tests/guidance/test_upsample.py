@@ -1,0 +1,46 @@
+"""The trilinear upsampling of the sub-voxel likelihood: PyTorch's forward, a separable adjoint."""
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from stages.guidance.upsample import axis_adjoint, phase_offsets, upsample_trilinear
+
+
+def _reference(logits: torch.Tensor, factor: int) -> torch.Tensor:
+    return F.interpolate(logits.unsqueeze(1), scale_factor=factor, mode="trilinear", align_corners=False).squeeze(1)
+
+
+@pytest.mark.parametrize("factor", [2, 3, 4])
+def test_forward_and_gradient_equal_autograd_of_interpolate(factor: int) -> None:
+    """Same lattice values bit for bit; the closed-form backward equals autograd's to float64 rounding."""
+    gen = torch.Generator().manual_seed(factor)
+    logits = torch.randn(2, 4, 5, 6, dtype=torch.float64, generator=gen, requires_grad=True)
+    upstream = torch.randn(2, 4 * factor, 5 * factor, 6 * factor, dtype=torch.float64, generator=gen)
+    ours = upsample_trilinear(logits, factor)
+    assert torch.equal(ours, _reference(logits, factor))
+    (expected,) = torch.autograd.grad(_reference(logits, factor), logits, upstream)
+    (got,) = torch.autograd.grad(ours, logits, upstream)
+    torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-12)
+
+
+def test_gradcheck() -> None:
+    logits = torch.randn(1, 3, 3, 4, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda x: upsample_trilinear(x, 2), (logits,))
+
+
+def test_axis_adjoint_is_the_transpose_of_a_brute_force_interpolation_matrix() -> None:
+    """Plain loops build the 1-D interpolation matrix from the source-index rule (clamped at
+    both ends); its transpose applied to a vector is axis_adjoint's result."""
+    n, factor = 5, 2
+    matrix = torch.zeros(n * factor, n, dtype=torch.float64)
+    for j in range(n * factor):
+        source = max((j + 0.5) / factor - 0.5, 0.0)
+        low = int(source)
+        high = min(low + 1, n - 1)
+        matrix[j, low] += 1 - (source - low)
+        matrix[j, high] += source - low
+    vector = torch.randn(n * factor, dtype=torch.float64)
+    torch.testing.assert_close(axis_adjoint(vector[None], 1, factor)[0], matrix.T @ vector)
+    assert phase_offsets(2) == [-0.25, 0.25]
