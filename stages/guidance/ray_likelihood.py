@@ -522,11 +522,10 @@ def _padded_hits(observations: Sequence[RayObservations], device: torch.device |
     """Each element's hit voxels and counts as (B, K) rows, K the largest number of hit
     voxels, padded with voxel 0 and count 0 (which adds nothing to the energy or its gradient)."""
     hit = [o.active_hits > 0 for o in observations]
-    width = max(1, max(int(h.sum()) for h in hit))
-    voxel = torch.zeros(len(observations), width, dtype=torch.long, device=device)
-    count = torch.zeros(len(observations), width, dtype=torch.float32, device=device)
-    for row, (o, h) in enumerate(zip(observations, hit)):
-        n = int(h.sum())
+    sizes = [int(h.sum()) for h in hit]
+    voxel = torch.zeros(len(observations), max([1, *sizes]), dtype=torch.long, device=device)
+    count = torch.zeros(voxel.shape, dtype=torch.float32, device=device)
+    for row, (o, h, n) in enumerate(zip(observations, hit, sizes)):
         voxel[row, :n] = o.active_index[h].to(device)
         count[row, :n] = o.active_hits[h].to(device, torch.float32)
     return voxel, count

@@ -23,10 +23,6 @@ def upsample_trilinear(logits: torch.Tensor, factor: int) -> torch.Tensor:
     return _TrilinearUpsample.apply(logits, factor)
 
 
-def _interpolate(logits: torch.Tensor, factor: int) -> torch.Tensor:
-    return F.interpolate(logits.unsqueeze(1), scale_factor=factor, mode="trilinear", align_corners=False).squeeze(1)
-
-
 def phase_offsets(factor: int) -> list[float]:
     """Where fine cell ``factor * i + a`` sits relative to coarse cell ``i``, in coarse cells,
     for each phase ``a``: ``(a + 0.5) / factor - 0.5``, in (-0.5, 0.5)."""
@@ -62,7 +58,7 @@ class _TrilinearUpsample(torch.autograd.Function):
     def forward(ctx, logits: torch.Tensor, factor: int) -> torch.Tensor:
         """PyTorch's own interpolation (the lattice logits are unchanged)."""
         ctx.factor = factor
-        return _interpolate(logits, factor)
+        return F.interpolate(logits.unsqueeze(1), scale_factor=factor, mode="trilinear", align_corners=False).squeeze(1)
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:

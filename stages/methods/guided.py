@@ -91,7 +91,8 @@ def ray_energy(decode: Callable[[torch.Tensor], torch.Tensor], obs, lambda_f: fl
     def chunked(x1: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         bounds = [(start, min(start + chunk, x1.shape[0])) for start in range(0, x1.shape[0], chunk)]
         for bound in bounds:
-            parts.setdefault(bound, observation_rows(obs, *bound))
+            if bound not in parts:
+                parts[bound] = observation_rows(obs, *bound)
         total, occ, free = _ChunkedEnergy.apply(x1, lambda x, bound: whole(x, parts[bound]), bounds)
         return total, {"occupancy": occ, "free": free}
 
