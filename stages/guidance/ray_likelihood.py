@@ -591,7 +591,7 @@ class DenseRayNLL(torch.autograd.Function):
                 ) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, N) logits and free counts, (B, K) hit voxels and counts -> (occupancy, free) sums."""
         occupancy = (hit_count * F.softplus(-logits.gather(1, hit_voxel))).sum(dim=1)
-        free_term = (free * F.softplus(logits)).sum(dim=1)
+        free_term = F.softplus(logits).mul_(free).sum(dim=1)
         ctx.save_for_backward(torch.sigmoid(logits), free, hit_voxel, hit_count)
         return occupancy, free_term
 

@@ -4,17 +4,18 @@ The sub-voxel likelihood reads the decoder's (B, R, R, R) logits on a lattice ``
 (``F.interpolate(..., mode="trilinear", align_corners=False)``) at every guided step, forward
 and backward. On CPU, PyTorch's backward of that interpolation scatters every fine cell's
 gradient to its eight coarse neighbours and was the largest single operator of the energy
-(0.19 s of 0.49 s at batch 30, five views, on a 2-core AMD EPYC). The interpolation is
-separable and, along one axis, fine cell ``s i + a`` reads coarse cells ``i`` and ``i - 1``
-or ``i + 1`` with fixed weights that depend only on the phase ``a``; its adjoint is therefore
-a few strided in-place additions per axis. The forward stays PyTorch's own, so the lattice
-logits are bit-identical; the gradient equals autograd's to float rounding
-(``tests/guidance/test_upsample.py``).
+(0.19 s of 0.49 s at batch 30, five views, on a 2-core AMD EPYC), and its forward the next
+(0.045-0.055 s). The interpolation is separable and, along one axis, fine cell ``s i + a``
+reads coarse cells ``i`` and ``i - 1`` or ``i + 1`` with fixed weights that depend only on
+the phase ``a``; both the interpolation and its adjoint are therefore a few strided in-place
+additions per axis (forward 0.015 s at batch 30 on the same machine). The lattice logits
+equal PyTorch's ``F.interpolate`` to float rounding (the products are summed axis by axis
+instead of in one expression), the gradient equals autograd's of ``F.interpolate`` to float
+rounding (``tests/guidance/test_upsample.py``).
 """
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 
 
 def upsample_trilinear(logits: torch.Tensor, factor: int) -> torch.Tensor:
@@ -27,6 +28,23 @@ def phase_offsets(factor: int) -> list[float]:
     """Where fine cell ``factor * i + a`` sits relative to coarse cell ``i``, in coarse cells,
     for each phase ``a``: ``(a + 0.5) / factor - 0.5``, in (-0.5, 0.5)."""
     return [(a + 0.5) / factor - 0.5 for a in range(factor)]
+
+
+def axis_interpolate(values: torch.Tensor, dim: int, factor: int) -> torch.Tensor:
+    """Linear interpolation by ``factor`` along ``dim`` (size n -> factor * n) at the fine cell
+    centres, source indices clamped at both ends (``align_corners=False``).
+
+    Phase a with offset d < 0 is (1 + d) x[i] + (-d) x[i - 1], with d > 0 (1 - d) x[i] + d x[i + 1];
+    the first (last) cell stands in for its missing neighbour.
+    """
+    n = values.shape[dim]
+    out = values.new_empty(values.shape[:dim] + (n, factor) + values.shape[dim + 1:])
+    for a, offset in enumerate(phase_offsets(factor)):
+        phase, w = out.select(dim + 1, a), abs(offset)
+        torch.mul(values, 1 - w, out=phase)
+        if offset:
+            _add_neighbour(phase, values, dim, w, reads_previous=offset < 0, edge=0 if offset < 0 else n - 1)
+    return out.reshape(values.shape[:dim] + (n * factor,) + values.shape[dim + 1:])
 
 
 def axis_adjoint(grad: torch.Tensor, dim: int, factor: int) -> torch.Tensor:
@@ -42,23 +60,33 @@ def axis_adjoint(grad: torch.Tensor, dim: int, factor: int) -> torch.Tensor:
     for a, offset in enumerate(phase_offsets(factor)):
         g, w = phases.select(dim + 1, a), abs(offset)
         out = g * (1 - w) if out is None else out.add_(g, alpha=1 - w)
-        if offset < 0:
-            out.narrow(dim, 0, n - 1).add_(g.narrow(dim, 1, n - 1), alpha=w)
-            out.narrow(dim, 0, 1).add_(g.narrow(dim, 0, 1), alpha=w)
-        elif offset > 0:
-            out.narrow(dim, 1, n - 1).add_(g.narrow(dim, 0, n - 1), alpha=w)
-            out.narrow(dim, n - 1, 1).add_(g.narrow(dim, n - 1, 1), alpha=w)
+        if offset:
+            _add_neighbour(out, g, dim, w, reads_previous=offset > 0, edge=0 if offset < 0 else n - 1)
     return out
 
 
+def _add_neighbour(target: torch.Tensor, source: torch.Tensor, dim: int, weight: float, reads_previous: bool,
+                   edge: int) -> None:
+    """target[i] += weight * source[i - 1] (``reads_previous``) or source[i + 1] along ``dim``, in
+    place; the edge cell ``edge`` the shift leaves out gets weight * source[edge] (the clamped index)."""
+    n = target.shape[dim]
+    if reads_previous:
+        target.narrow(dim, 1, n - 1).add_(source.narrow(dim, 0, n - 1), alpha=weight)
+    else:
+        target.narrow(dim, 0, n - 1).add_(source.narrow(dim, 1, n - 1), alpha=weight)
+    target.narrow(dim, edge, 1).add_(source.narrow(dim, edge, 1), alpha=weight)
+
+
 class _TrilinearUpsample(torch.autograd.Function):
-    """PyTorch's trilinear interpolation forward; the backward applies axis_adjoint on each axis."""
+    """axis_interpolate on each axis forward, axis_adjoint on each axis backward."""
 
     @staticmethod
     def forward(ctx, logits: torch.Tensor, factor: int) -> torch.Tensor:
-        """PyTorch's own interpolation (the lattice logits are unchanged)."""
+        """The separable interpolation, last axis first (each pass reads the smallest tensor)."""
         ctx.factor = factor
-        return F.interpolate(logits.unsqueeze(1), scale_factor=factor, mode="trilinear", align_corners=False).squeeze(1)
+        for dim in (3, 2, 1):
+            logits = axis_interpolate(logits, dim, factor)
+        return logits
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:
