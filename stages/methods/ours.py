@@ -61,12 +61,13 @@ def observe(likelihood, objects: list[ObjectInputs], backbone: Backbone) -> Batc
     return BatchedRayObservations.from_list(obs).to(backbone.device)
 
 
-def energy_of(backbone: Backbone, objects: list[ObjectInputs], g: DictConfig, chunk: int = 0) -> EnergyFn:
-    """The configured energy of these objects' observations, as a function of shape latents
-    (``chunk``: objects per decoder and energy pass, ``backbone.energy_chunk``; 0 = all)."""
+def energy_of(backbone: Backbone, objects: list[ObjectInputs], cfg: DictConfig) -> EnergyFn:
+    """The configured energy (``cfg.guidance``) of these objects' observations, as a function of
+    shape latents, decoded ``cfg.backbone.energy_chunk`` objects per pass (0 = all)."""
+    g = cfg.guidance
     likelihood = likelihood_of(g)
     return ray_energy(backbone.decode_logits, observe(likelihood, objects, backbone), g.lambda_f, g.reduction,
-                      g.terms, likelihood.grid_logits, chunk)
+                      g.terms, likelihood.grid_logits, cfg.backbone.energy_chunk)
 
 
 class Guided:
@@ -84,7 +85,7 @@ class Guided:
         """Integrate the guided velocity from the objects' noise, then the final projection
         steps (guidance.final_steps); one guidance trace per object."""
         s, g, trace = cfg.sampler, cfg.guidance, GuidanceTrace()
-        energy = energy_of(backbone, objects, g, cfg.backbone.energy_chunk)
+        energy = energy_of(backbone, objects, cfg)
         velocity = guided_velocity(self.velocity(backbone, objects, cfg), energy, guidance_settings(g), trace)
         latents = integrate(velocity, initial_noise(backbone, objects), s.steps, s.rescale_t, progress, self.name)
         if g.final_steps:

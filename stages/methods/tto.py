@@ -46,7 +46,7 @@ class TTO(Prior):
                progress: bool = True) -> tuple[torch.Tensor, list[dict]]:
         """The prior's sample, then ``steps`` Adam steps; the trace records the energy."""
         latents, _ = super().sample(backbone, objects, cfg, progress)
-        energy = energy_of(backbone, objects, cfg.guidance, cfg.backbone.energy_chunk)
+        energy = energy_of(backbone, objects, cfg)
         z = latents.to(backbone.device).clone().requires_grad_(True)
         optimiser = torch.optim.Adam([z], lr=self.lr)
         history = []
