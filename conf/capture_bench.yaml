@@ -1,4 +1,4 @@
-# `python -m pipeline.capture_bench`: reconstructions of simulated single-view RGB-D captures of the unseen
+# `python -m pipeline.capture_bench`: reconstructions of simulated RGB-D captures (bench.capture.views each) of the unseen
 # meshes (stages/datasets/unseen.py) scored against their ground truth (a benchmark, not a test). It is the
 # main config with dataset=captures, so method=..., guidance.*, sampler.steps=... apply as in any run.
 defaults:
@@ -10,7 +10,8 @@ bench:
   meshes: [torus, trefoil_knot, spring, star, blob, dumbbell, rocket, stairs, mushroom, goblet]
   seed: 100               # capture i is simulated with seed + i (seeds 0-3 chose the capture guidance below: held out)
   captures: ${paths.outputs}/capture_bench/captures   # simulated capture folders (kept while settings and seeds hold)
-  capture: {}             # simulator settings over its defaults (conf/simulate_capture.yaml lists them)
+  capture:                # simulator settings over its defaults (conf/simulate_capture.yaml lists them; add others with +)
+    views: 1              # cameras per capture (> 1: views/ with cam_to_world each, results in the world frame)
   num_points: 20000       # surface samples per mesh for the Chamfer distance
   targets:
     residual_fraction: 0.01   # median |depth residual| <= this fraction of the GT's bounding-box diagonal

@@ -25,6 +25,9 @@ capture:
   depth_format: npy       # npy (float32 metres) or png (uint16, metres = value * depth_scale)
   depth_scale: 0.001      # metres per depth.png unit
   background: [1.0, 1.0, 1.0]       # photo background RGB in [0, 1]
+  views: 1                # cameras; > 1 writes views/view<k>/ with cam_to_world each (docs/capture.md)
+  azimuth_spread_deg: 360.0         # view k turned about gravity by k x spread / views...
+  azimuth_jitter_deg: 10.0          # ...plus up to this
   sensor:
     sigma_base: 0.001     # z noise std (m) = sigma_base + sigma_quadratic * z^2
     sigma_quadratic: 0.0015

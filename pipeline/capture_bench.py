@@ -1,5 +1,5 @@
-"""`python -m pipeline.capture_bench`: reconstructions of simulated single-view RGB-D captures
-against their ground truth.
+"""`python -m pipeline.capture_bench`: reconstructions of simulated RGB-D captures (single-view by
+default; `bench.capture.views=N` for N views with their poses) against their ground truth.
 
 The unseen meshes of stages/datasets/unseen.py (no procedural kind of the embedded benchmark)
 are captured by the simulator (stages.capture.simulate, settings `bench.capture` over its
@@ -12,8 +12,9 @@ here only to score. Printed and written to outputs/capture_bench/capture_bench.{
 - residual / diag: the median absolute depth residual over the GT's bounding-box diagonal (target
   <= `bench.targets.residual_fraction`);
 - silhouette IoU (target >= `bench.targets.silhouette_iou`);
-- Chamfer distance in the camera frame, no alignment (`stages.capture.report.chamfer_to_truth`),
-  of ours and of the prior, and their ratio (target <= `bench.targets.chamfer_ratio`);
+- Chamfer distance in the capture's frame (camera; world with several views), no alignment
+  (`stages.capture.report.chamfer_to_truth`), of ours and of the prior, and their ratio (target
+  <= `bench.targets.chamfer_ratio`);
 - the frame estimate against the simulated pose: centre offset over the GT's size, and the
   scale ratio (the boxes are taken in different horizontal axes, so a ratio of 1 is not the aim).
 """
@@ -114,7 +115,7 @@ def _fmt(value: float | None, spec: str) -> str:
 
 def to_markdown(result: dict) -> str:
     """The benchmark as Markdown."""
-    lines = [f"Simulated single-view captures of {len(result['rows'])} unseen meshes; {result['setup']}", "",
+    lines = [f"Simulated {result['views']}-view captures of {len(result['rows'])} unseen meshes; {result['setup']}", "",
              "| capture | size m | residual med mm | residual / diag | silhouette IoU | coverage | CD ours mm | "
              "CD prior mm | CD ratio | centre offset / size | scale ratio |", "|---|" + "---|" * 10]
     for r in result["rows"]:
@@ -127,8 +128,8 @@ def to_markdown(result: dict) -> str:
         sign = "<=" if s["at_most"] else ">="
         lines.append(f"| {key} | {_fmt(s['median'], '.4f')} | {sign} {s['target']} | {s['met']} / {s['of']} |")
     lines += ["", "CD: mean of the two directions' mean nearest-neighbour distances (unsquared, metres shown in mm) "
-              "between surface samples, in the camera frame without alignment; CD ratio = ours / prior, the prior "
-              "placed by the same frame estimate. residual: median |reconstruction z - measured z| over the measured "
+              "between surface samples, in the capture's frame (camera; world with several views) without "
+              "alignment; CD ratio = ours / prior, the prior placed by the same frame estimate. residual: median |reconstruction z - measured z| over the measured "
               "object pixels the reconstruction covers; diag: the ground truth's bounding-box diagonal."]
     return "\n".join(lines) + "\n"
 
@@ -152,7 +153,8 @@ def main(cfg: DictConfig) -> None:
     setup = (f"method {cfg.method.name}, baseline {cfg.summary.baseline}, backbone {cfg.backbone.name}, "
              f"{cfg.sampler.steps} steps, {cfg.captures.refine_rounds} frame re-fit(s), {settings.width}x{settings.height} "
              f"px, capture seeds {b.seed}..{int(b.seed) + len(rows) - 1}; {time.perf_counter() - start:.0f} s")
-    result = {"setup": setup, "rows": rows, "summary": summarise(rows, b.targets), "computed": ex.computed}
+    result = {"setup": setup, "views": settings.views, "rows": rows, "summary": summarise(rows, b.targets),
+              "computed": ex.computed}
     markdown = to_markdown(result)
     write_report(Path(cfg.paths.outputs) / "capture_bench", "capture_bench", result, markdown)
     print(markdown)

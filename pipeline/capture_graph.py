@@ -6,7 +6,8 @@ prior's branch (`summary.prior_baseline`): sample, decode and capture_result aga
 baseline method on the same final views, i.e. placed by the same frame estimate. The sampling
 and decoding stages are the experiment's own, reading the capture views where they read the
 rendered views (and each views node's rays counted once by the observations stage, when a
-guided method reads them); every node samples from one view (`observability.num_views` = 1).
+guided method reads them); every node reads up to `captures.max_views` views of each capture
+(`observability.num_views`), all a capture has when it has fewer.
 """
 from __future__ import annotations
 
@@ -20,14 +21,22 @@ from stages import capture_observations, capture_result, decode, observe, sample
 
 OBSERVE, RESULT = "capture_observations", "capture_result"
 VIEWS_NEED, COUNTS_NEED = "render_observations", "observations"
-SINGLE_VIEW = {"observability.num_views": 1}
 
 
-def views_nodes(name: str, module, upstream: dict[str, str], replace: dict[str, Any]) -> list[Node]:
+def view_limit(cfg: DictConfig) -> dict[str, Any]:
+    """The replacement every capture node gets: at most ``captures.max_views`` views per capture."""
+    limit = int(cfg.captures.max_views)
+    if limit < 1:
+        raise ValueError(f"captures.max_views={limit}: must be >= 1")
+    return {"observability.num_views": limit}
+
+
+def views_nodes(name: str, module, upstream: dict[str, str], replace: dict[str, Any],
+                limit: dict[str, Any]) -> list[Node]:
     """A node making views, and the node counting their rays on the likelihood's grid (run only
     when a guided method reads it)."""
     return [Node(name, module, upstream, replace=replace),
-            Node(f"{COUNTS_NEED}_{name}", observe, {VIEWS_NEED: name}, replace=SINGLE_VIEW, optional=True)]
+            Node(f"{COUNTS_NEED}_{name}", observe, {VIEWS_NEED: name}, replace=limit, optional=True)]
 
 
 def shape_nodes(suffix: str, views: str, replace: dict[str, Any], branch: str | None) -> list[Node]:
@@ -38,18 +47,19 @@ def shape_nodes(suffix: str, views: str, replace: dict[str, Any], branch: str | 
                  branch=branch)]
 
 
-def refinement(round_index: int, views: str) -> list[Node]:
+def refinement(round_index: int, views: str, limit: dict[str, Any]) -> list[Node]:
     """One round: a shape in the frame of ``views``, then the frame re-fitted to it."""
     suffix = f"_round{round_index}"
-    return [*shape_nodes(suffix, views, SINGLE_VIEW, None),
+    return [*shape_nodes(suffix, views, limit, None),
             *views_nodes(f"capture_refine{round_index + 1}", capture_observations,
                          {"decode": f"decode{suffix}", VIEWS_NEED: views},
-                         {**SINGLE_VIEW, capture_observations.REFINE_ROUND: round_index + 1})]
+                         {**limit, capture_observations.REFINE_ROUND: round_index + 1}, limit)]
 
 
-def result_branch(prefix: str, suffix: str, views: str, method: DictConfig | None = None) -> list[Node]:
+def result_branch(prefix: str, suffix: str, views: str, limit: dict[str, Any],
+                  method: DictConfig | None = None) -> list[Node]:
     """Sample, decode and capture_result nodes of one branch (``method`` replaces the configured one)."""
-    replace = {**SINGLE_VIEW, **({"method": method} if method is not None else {})}
+    replace = {**limit, **({"method": method} if method is not None else {})}
     return [*shape_nodes(suffix, views, replace, prefix),
             Node(f"{RESULT}{suffix}", capture_result, {"decode": f"decode{suffix}", VIEWS_NEED: views},
                  replace=replace, branch=prefix)]
@@ -60,13 +70,14 @@ def capture_graph(cfg: DictConfig) -> Graph:
     rounds = int(cfg.captures.refine_rounds)
     if rounds < 0:
         raise ValueError(f"captures.refine_rounds={rounds}: must be >= 0")
-    nodes, views = views_nodes(OBSERVE, capture_observations, {}, SINGLE_VIEW), OBSERVE
+    limit = view_limit(cfg)
+    nodes, views = views_nodes(OBSERVE, capture_observations, {}, limit, limit), OBSERVE
     for k in range(rounds):
-        nodes += refinement(k, views)
+        nodes += refinement(k, views, limit)
         views = f"capture_refine{k + 1}"
     results = {METHOD_PREFIX: RESULT}
     if cfg.summary.prior_baseline:
-        nodes += result_branch(BASELINE_PREFIX, "_prior", views, method_config(cfg.summary.baseline))
+        nodes += result_branch(BASELINE_PREFIX, "_prior", views, limit, method_config(cfg.summary.baseline))
         results[BASELINE_PREFIX] = f"{RESULT}_prior"
-    nodes += result_branch(METHOD_PREFIX, "", views)
+    nodes += result_branch(METHOD_PREFIX, "", views, limit)
     return Graph(tuple(nodes), results)

@@ -6,10 +6,12 @@ before any work, cached stages (a second call recomputes nothing), an MLflow run
 capture_result entry's files are published into `out` (default
 `<paths.outputs>/reconstruct/<capture folder name>/`), all at once by a rename:
 
-    mesh.glb, mesh.ply   the reconstruction in the camera frame (OpenCV axes, metres), coloured from the photo
-    overlay.png          the photo, the reconstruction's silhouette over it, the depth residual heatmap
-    report.json          depth residual, silhouette IoU, coverage, object_to_camera, up and its source,
-                         the method and sampling settings, the input's drop counts
+    mesh.glb, mesh.ply   the reconstruction in the camera frame (OpenCV axes, metres; with views/, the
+                         world frame of their cam_to_world), coloured from the photos
+    overlay.png          per view: the photo, the reconstruction's silhouette over it, the depth residual
+    report.json          depth residual, silhouette IoU, coverage (pooled over the views, and per view),
+                         object_to_camera, object_to_world, up and its source, the method and sampling
+                         settings, the input's drop counts
 
 Bad input (a capture the reader refuses, a bad config value) prints one `error:` line naming the
 file or key and exits with code 2, having written nothing.

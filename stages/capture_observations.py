@@ -1,12 +1,13 @@
 """Stage "capture observations": an RGB-D capture made into the views the sampling stage reads.
 
-The capture (camera frame, metres) gets an object frame estimated from its measured points and
-the rest of its silhouette (stages.capture.frame), and its photo becomes one conditioning view
-in the canonical frame (stages.capture.view): the same artifact type as "render observations"
-(RGB, mask, depth and camera of each view), so the sampling and decoding stages run on it
-unchanged. Its depth is the virtual view's splatted
-measurement, NaN where unknown (no background ray, no point: stages.observations.from_views
-counts neither).
+The capture (one view, or several with their poses: stages.capture.multiview) gets an object
+frame estimated from its measured points and the rest of its silhouettes (stages.capture.frame)
+in the reference view's camera frame, and each view's photo becomes a conditioning view in the
+canonical frame (stages.capture.view), the reference first: the same artifact type as "render
+observations" (RGB, mask, depth and camera of each view), so the sampling and decoding stages
+run on it unchanged (the backbone is conditioned on the first view; the guidance reads the rays
+of every view). A view's depth is its virtual view's splatted measurement, NaN where unknown
+(no background ray, no point: stages.observations.from_views counts neither).
 
 The same module declares the refinement rounds of the frame (node config `captures.refine_round`
 > 0, set by the capture graph): stage "capture_refine" re-fits the frame to the measured points
@@ -26,6 +27,7 @@ from PIL import Image
 from pipeline.stage import Stage
 from stages.capture.frame import FrameSettings, ObjectFrame, initial_frame, refined_frame, silhouette_points
 from stages.capture.io import Capture, capture_points
+from stages.capture.multiview import CaptureSet
 from stages.capture.view import ConditioningView, ViewSettings, conditioning_view
 from stages.datasets.meshing import voxel_centers
 from stages.render_observations import RenderedViews
@@ -38,12 +40,15 @@ WRITES = ("views.npz", "cameras.json", "frame.json", "conditioning.png")
 
 @dataclass
 class CaptureViews(RenderedViews):
-    """One capture's conditioning view (V = 1) in the canonical frame, as RenderedViews (no
-    ground truth: gt_path is None; depth NaN where unknown), with the frame it was made under.
+    """One capture's conditioning views (V = its views, the reference first) in the canonical
+    frame, as RenderedViews (no ground truth: gt_path is None; depth NaN where unknown), with
+    the frame they were made under.
 
     Fields:
-        frame: the estimated object frame (canonical cube -> camera frame).
-        info: the capture's name, image size, K, mask source, drop counts and reader notes.
+        frame: the estimated object frame (canonical cube -> the reference camera frame).
+        info: the reference view's name, image size, K, mask source, drop counts and reader
+            notes; `views` and `cam_to_world` (every view's name and pose), and with several
+            views `view_inputs` (the same facts for each view).
     """
 
     frame: ObjectFrame
@@ -79,19 +84,27 @@ def view_settings(cfg: DictConfig) -> ViewSettings:
 
 
 def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
-    """Estimate (or re-fit) each capture's frame and write its conditioning view."""
+    """Estimate (or re-fit) each capture's frame and write its conditioning views."""
     cfg = ctx.cfg
     for k, (spec, out) in enumerate(zip(objects, out_dirs)):
-        capture: Capture = spec.load()
-        points, _ = capture_points(capture)
-        extent = np.concatenate([points, silhouette_points(capture.depth, capture.mask, capture.K)])
+        captures: CaptureSet = spec.load()
+        extent = extent_points(captures)
         if refine_round(cfg) == 0:
-            frame = initial_frame(extent, capture.up, frame_settings(cfg))
+            frame = initial_frame(extent, captures.up(), frame_settings(cfg), front_filled=not captures.multiview)
         else:
             frame = refit(upstream["render_observations"][k].frame, extent, upstream["decode"][k].logits,
                           float(cfg.decode.threshold), frame_settings(cfg))
-        view = conditioning_view(capture.rgb, capture.mask, points, capture.K, frame, view_settings(cfg))
-        write_entry(out, view, frame, capture_info(capture, len(points)))
+        views = [conditioning_view(view.rgb, view.mask, capture_points(view)[0], view.K,
+                                   frame.seen_from(captures.to_reference(i)), view_settings(cfg))
+                 for i, view in enumerate(captures.views)]
+        write_entry(out, views, frame, captures_info(captures))
+
+
+def extent_points(captures: CaptureSet) -> np.ndarray:
+    """Every view's measured points and silhouette points in the reference camera frame."""
+    return np.concatenate([captures.measured_points(), *(
+        captures.in_reference(i, silhouette_points(view.depth, view.mask, view.K))
+        for i, view in enumerate(captures.views))])
 
 
 def refit(frame: ObjectFrame, points: np.ndarray, logits: np.ndarray, threshold: float,
@@ -100,20 +113,29 @@ def refit(frame: ObjectFrame, points: np.ndarray, logits: np.ndarray, threshold:
     return refined_frame(frame, points, voxel_centers(logits.shape[0])[logits > threshold], settings)
 
 
+def captures_info(captures: CaptureSet) -> dict:
+    """What the report says about the input: the reference view's facts, every view's name and
+    pose, and with several views each view's facts."""
+    per_view = [capture_info(view, len(capture_points(view)[0])) for view in captures.views]
+    info = {**per_view[0], "capture": captures.name, **captures.info()}
+    return {**info, "view_inputs": per_view} if captures.multiview else info
+
+
 def capture_info(capture: Capture, measured_points: int) -> dict:
-    """What the report says about the input."""
+    """What the report says about one view of the input."""
     return {"capture": capture.name, "width": capture.width, "height": capture.height, "K": capture.K.tolist(),
             "depth_file": capture.depth_file, "mask_source": capture.mask_source, "measured_points": measured_points,
             "dropped_nonfinite_depth": capture.dropped_nonfinite_depth,
             "dropped_negative_depth": capture.dropped_negative_depth, "notes": list(capture.notes)}
 
 
-def write_entry(out: Path, view: ConditioningView, frame: ObjectFrame, info: dict) -> None:
-    """The view as a one-view RenderedViews entry, the frame and a picture of the view."""
-    np.savez_compressed(out / "views.npz", rgb=view.rgb[None], mask=view.mask[None], depth=view.depth[None])
-    (out / "cameras.json").write_text(json.dumps([view.camera.to_dict()]))
+def write_entry(out: Path, views: list[ConditioningView], frame: ObjectFrame, info: dict) -> None:
+    """The views as a RenderedViews entry, the frame and a picture of the views (one row each)."""
+    np.savez_compressed(out / "views.npz", rgb=np.stack([v.rgb for v in views]),
+                        mask=np.stack([v.mask for v in views]), depth=np.stack([v.depth for v in views]))
+    (out / "cameras.json").write_text(json.dumps([v.camera.to_dict() for v in views]))
     (out / "frame.json").write_text(json.dumps({"frame": frame.to_dict(), "info": info}, indent=1))
-    Image.fromarray(view_picture(view)).save(out / "conditioning.png")
+    Image.fromarray(np.concatenate([view_picture(v) for v in views], axis=0)).save(out / "conditioning.png")
 
 
 def view_picture(view: ConditioningView) -> np.ndarray:

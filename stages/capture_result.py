@@ -1,14 +1,17 @@
-"""Stage "capture result": a capture's reconstruction in its camera frame, an overlay and a report.
+"""Stage "capture result": a capture's reconstruction in its own frame, an overlay and a report.
 
-The decoded canonical mesh (coloured from the conditioning view, i.e. the photo) is placed in
-the camera frame (OpenCV axes, metres) by the frame its views were made under, refined once more
-with the shape: scaled about the camera centre by the factor that puts the reconstruction on
-the measured depth (`fitted_depth_scale`, at most `captures.depth_fit` away from 1; the
-silhouette is unchanged). It is written as mesh.glb and mesh.ply; an empty prediction writes
-empty mesh files. It is compared with the
-capture (stages.capture.report): overlay.png shows the photo, the reconstruction's silhouette
-over it and the depth residual; report.json holds the metrics, object_to_camera, where up came
-from, the method and every sampling setting, and what the reader dropped from the input.
+The decoded canonical mesh (coloured from the conditioning view, i.e. the reference photo) is
+placed by the frame its views were made under, refined once more with the shape: scaled by the
+factor that puts the reconstruction on the measured depth, at most `captures.depth_fit` away
+from 1. With one view the scale is about the camera centre (`fitted_depth_scale`: the
+silhouette is unchanged), with several about the object's centre (`fitted_centre_scale`). The mesh
+is written as mesh.glb and mesh.ply in the world frame of the views' `cam_to_world` (OpenCV
+camera axes and metres; one view without a pose: its camera frame); an empty prediction writes
+empty mesh files. It is compared with every view in that view's camera frame
+(stages.capture.report): overlay.png shows, per view, the photo, the reconstruction's
+silhouette over it and the depth residual; report.json holds the metrics pooled over the views
+(and each view's with several), object_to_camera (the reference view's) and object_to_world,
+where up came from, the method and every sampling setting, and what the reader dropped.
 """
 from __future__ import annotations
 
@@ -16,19 +19,25 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+import trimesh
 from omegaconf import DictConfig
 from PIL import Image
 
 from pipeline.stage import Stage, read_params
 from stages import sample
-from stages.capture.io import capture_points
-from stages.capture.report import (ReportSettings, box_diagonal, camera_frame_mesh, compare_depth,
-                                   fitted_depth_scale, metrics_of, overlay_image)
+from stages.decode import colour_from_views
+from stages.capture.frame import ObjectFrame
+from stages.capture.multiview import CaptureSet
+from stages.capture.report import (DepthComparison, ReportSettings, box_diagonal, camera_frame_mesh, compare_depth,
+                                   fitted_centre_scale, fitted_depth_scale, metrics_of, overlay_image, pooled_metrics,
+                                   stacked)
 
 WRITES = ("mesh.glb", "mesh.ply", "overlay.png", "report.json")
-CONVENTIONS = ("mesh and object_to_camera in the capture's camera frame: OpenCV axes (x right, y down, "
-               "z forward), metres; object_to_camera maps the canonical cube [-0.5, 0.5]^3 (z up) by "
-               "p_cam = s R p_can + t; depth residual = reconstruction z - measured z")
+CONVENTIONS = ("mesh in the world frame of the views' cam_to_world (a single view without one: its camera "
+               "frame), metres; cameras in OpenCV axes (x right, y down, z forward); object_to_camera maps the "
+               "canonical cube [-0.5, 0.5]^3 (z up) into the reference (first) view's camera frame by "
+               "p_cam = s R p_can + t, object_to_world into the world frame; depth residual = reconstruction z - "
+               "measured z in each view's camera")
 
 
 @dataclass
@@ -52,7 +61,7 @@ def stage(cfg: DictConfig) -> Stage:
     return Stage(name="capture_result", version=1,
                  reads=("captures.report", "captures.refine_rounds", "captures.depth_fit", *sample.stage(cfg).reads),
                  needs=("decode", "render_observations"), writes=WRITES, figures=("overlay.png",),
-                 doc="Camera-frame mesh, overlay and report of each capture's reconstruction.")
+                 doc="Each capture's reconstruction in its frame (camera, or world with views), overlay and report.")
 
 
 def report_settings(cfg: DictConfig) -> ReportSettings:
@@ -75,28 +84,78 @@ def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
     cfg = ctx.cfg
     settings = _grouped(read_params(sample.stage(cfg), cfg), "guidance")
     for spec, decoded, views, out in zip(objects, upstream["decode"], upstream["render_observations"], out_dirs):
-        capture = spec.load()
-        canonical = decoded.mesh
-        frame, factor = views.frame, 1.0
-        mesh = None if canonical is None else camera_frame_mesh(canonical, frame)
-        points, _ = capture_points(capture)
-        diagonal = box_diagonal(points)
-        comparison = compare_depth(mesh, capture.depth, capture.mask, capture.K, diagonal, report_settings(cfg))
-        if mesh is not None:
-            factor = fitted_depth_scale(comparison, capture.depth, float(cfg.captures.depth_fit))
-            frame = frame.scaled_about_camera(factor)
-            mesh = camera_frame_mesh(canonical, frame)
-            comparison = compare_depth(mesh, capture.depth, capture.mask, capture.K, diagonal, report_settings(cfg))
-        metrics = metrics_of(comparison, capture.mask)
+        captures: CaptureSet = spec.load()
+        canonical = coloured_from_every_view(decoded.mesh, views) if captures.multiview else decoded.mesh
+        frame, factor, comparisons = placed(canonical, views.frame, captures, cfg)
+        world = ObjectFrame(captures.cam_to_world(0) @ frame.object_to_camera, frame.up, frame.up_source)
+        mesh = None if canonical is None else camera_frame_mesh(canonical, world)
         for name in ("mesh.glb", "mesh.ply"):
             (out / name).write_bytes(b"" if mesh is None else mesh.export(file_type=name.split(".")[1]))
-        Image.fromarray(overlay_image(capture.rgb, capture.mask, comparison)).save(out / "overlay.png")
-        report = {**metrics, "metrics": metrics, "object_to_camera": frame.object_to_camera.tolist(),
-                  "scale": frame.scale, "up": frame.up.tolist(), "up_source": frame.up_source,
-                  "depth_fit_factor": factor, "method": cfg.method.name, "settings": settings, "input": views.info,
-                  "refine_rounds": int(cfg.captures.refine_rounds), "conventions": CONVENTIONS,
+        overlays = [overlay_image(v.rgb, v.mask, c) for v, c in zip(captures.views, comparisons)]
+        Image.fromarray(stacked(overlays, [f"view {name}" for name in captures.view_names])).save(out / "overlay.png")
+        report = {**placement_report(frame, world, factor), "method": cfg.method.name, "settings": settings,
+                  "input": views.info, "refine_rounds": int(cfg.captures.refine_rounds), "conventions": CONVENTIONS,
                   "mesh_vertices": 0 if mesh is None else len(mesh.vertices)}
-        (out / "report.json").write_text(json.dumps(report, indent=1))
+        (out / "report.json").write_text(json.dumps({**metrics_report(captures, comparisons), **report}, indent=1))
+
+
+def coloured_from_every_view(mesh: trimesh.Trimesh | None, views) -> trimesh.Trimesh | None:
+    """The canonical mesh recoloured from every conditioning view (the decoder coloured it from
+    the views the method conditioned on, the reference only)."""
+    if mesh is None:
+        return None
+    mesh.visual.vertex_colors = colour_from_views(mesh, list(views.rgb), views.cameras)
+    return mesh
+
+
+def placement_report(frame: ObjectFrame, world: ObjectFrame, factor: float) -> dict:
+    """The report's placement: both similarities, the scale, up and the depth-fit factor."""
+    return {"object_to_camera": frame.object_to_camera.tolist(), "object_to_world": world.object_to_camera.tolist(),
+            "scale": frame.scale, "up": frame.up.tolist(), "up_source": frame.up_source, "depth_fit_factor": factor}
+
+
+def metrics_report(captures: CaptureSet, comparisons: list[DepthComparison]) -> dict:
+    """The pooled metrics (top level and under "metrics") and, with several views, each view's."""
+    masks = [view.mask for view in captures.views]
+    metrics = pooled_metrics(comparisons, masks)
+    report = {**metrics, "metrics": metrics}
+    if captures.multiview:
+        report["views"] = [{"view": name, **metrics_of(c, m)}
+                           for name, c, m in zip(captures.view_names, comparisons, masks)]
+    return report
+
+
+def compare_views(canonical: trimesh.Trimesh | None, frame: ObjectFrame, captures: CaptureSet,
+                  settings: ReportSettings) -> list[DepthComparison]:
+    """The canonical mesh placed by ``frame`` (reference camera frame) compared with every view
+    in its own camera frame, the tolerance from the box of every view's measured points."""
+    diagonal = box_diagonal(captures.measured_points())
+    comparisons = []
+    for index, view in enumerate(captures.views):
+        seen = frame.seen_from(captures.to_reference(index))
+        mesh = None if canonical is None else camera_frame_mesh(canonical, seen)
+        comparisons.append(compare_depth(mesh, view.depth, view.mask, view.K, diagonal, settings))
+    return comparisons
+
+
+def placed(canonical: trimesh.Trimesh | None, frame: ObjectFrame, captures: CaptureSet,
+           cfg: DictConfig) -> tuple[ObjectFrame, float, list[DepthComparison]]:
+    """The final frame, its depth-fit factor and the views' comparisons under it: the frame
+    scaled onto the measured depth, about the camera for one view (the silhouette stays), about
+    the object's centre for several (`fitted_centre_scale`)."""
+    comparisons = compare_views(canonical, frame, captures, report_settings(cfg))
+    limit = float(cfg.captures.depth_fit)
+    if canonical is None:
+        return frame, 1.0, comparisons
+    if captures.multiview:
+        centres = [frame.seen_from(captures.to_reference(i)).translation for i in range(len(captures.views))]
+        factor = fitted_centre_scale(comparisons, [v.depth for v in captures.views], [v.K for v in captures.views],
+                                     centres, limit)
+        frame = frame.scaled_about_centre(factor)
+    else:
+        factor = fitted_depth_scale(comparisons[0], captures.reference.depth, limit)
+        frame = frame.scaled_about_camera(factor)
+    return frame, factor, compare_views(canonical, frame, captures, report_settings(cfg))
 
 
 def load(entry: Path) -> CaptureResult:

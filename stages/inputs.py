@@ -37,16 +37,22 @@ def level_rays(cfg: DictConfig, object_id: str, views, seed: int) -> RaySet:
     if cfg.observations.source == "files":
         return load_user_observation(observation_file(cfg.observations.root, object_id))
     r = cfg.render
-    return from_views(views.depth, views.cameras, list(range(cfg.observability.num_views)), r.depth_noise,
+    return from_views(views.depth, views.cameras, views_used(views, cfg.observability.num_views), r.depth_noise,
                       r.pixel_stride, seed, background=True)
+
+
+def views_used(views, num_views: int) -> list[int]:
+    """The indices of an object's first ``num_views`` views, or of all its views when it has
+    fewer (a capture's count is its own; a rendered level always has enough: pipeline.validate)."""
+    return list(range(min(num_views, len(views.cameras))))
 
 
 def object_inputs(cfg: DictConfig, object_id: str, views, backbone, num_views: int, with_rays: bool,
                   observations: Any = None) -> ObjectInputs:
-    """Inputs of one object: its first ``num_views`` views, rays if asked, its counted
-    observations if given, noise from its own seed."""
+    """Inputs of one object: its first ``num_views`` views (all it has when fewer: a capture),
+    rays if asked, its counted observations if given, noise from its own seed."""
     seed = noise_seed(cfg.seed, object_id)
-    keep = list(range(num_views))
+    keep = views_used(views, num_views)
     return ObjectInputs(rgb=views.rgb[keep], mask=views.mask[keep], depth=views.depth[keep],
                         cameras=[views.cameras[i] for i in keep],
                         rays=level_rays(cfg, object_id, views, seed) if with_rays else None,

@@ -15,7 +15,8 @@ measured points, never asked for:
 The box of the initial estimate (`initial_frame`) is the box of the object's points, trimmed by
 the `trim` quantile on each side, with the unseen depth filled in: one view sees only the front,
 so the extent along canonical x (towards the camera) is taken as the larger of the seen one and
-the lateral (y) extent, measured back from the front. The object's points are the measured ones
+the lateral (y) extent, measured back from the front (with several views, whose points are in
+the reference view's camera frame, the back was seen: the trimmed box itself). The object's points are the measured ones
 and, for the mask pixels without a reading (grazing surfaces, dropouts: often the underside),
 `silhouette_points`: the pixel's ray at the depth of the nearest measured pixel, so the box
 spans the whole silhouette. `refined_frame` replaces that guess by a
@@ -97,6 +98,12 @@ class ObjectFrame:
         """Camera-frame points (N, 3) in the canonical frame."""
         return (points - self.object_to_camera[:3, 3]) @ self.rotation / self.scale
 
+    def seen_from(self, camera_to_reference: np.ndarray) -> "ObjectFrame":
+        """The same frame as seen from another camera, given that camera's rigid map into this
+        frame's camera (up rotated with it)."""
+        to_other = np.linalg.inv(camera_to_reference)
+        return ObjectFrame(to_other @ self.object_to_camera, to_other[:3, :3] @ self.up, self.up_source)
+
     def capture_camera(self, K: np.ndarray, width: int, height: int) -> Camera:
         """The capture's camera in the canonical frame: the same image of the scaled scene."""
         pose = np.eye(4)
@@ -109,6 +116,12 @@ class ObjectFrame:
         times ``factor``)."""
         T = self.object_to_camera.copy()
         T[:3] *= factor
+        return ObjectFrame(T, self.up, self.up_source)
+
+    def scaled_about_centre(self, factor: float) -> "ObjectFrame":
+        """The frame scaled by ``factor`` about the object's centre (its translation kept)."""
+        T = self.object_to_camera.copy()
+        T[:3, :3] *= factor
         return ObjectFrame(T, self.up, self.up_source)
 
     def to_dict(self) -> dict:
@@ -190,13 +203,15 @@ def _fitted(points: np.ndarray, up: np.ndarray, centre: np.ndarray, box, extent:
     return T
 
 
-def initial_frame(points: np.ndarray, up: np.ndarray | None, settings: FrameSettings = FrameSettings()) -> ObjectFrame:
-    """The frame of one view's measured camera-frame points (N, 3) (module docstring)."""
+def initial_frame(points: np.ndarray, up: np.ndarray | None, settings: FrameSettings = FrameSettings(),
+                  front_filled: bool = True) -> ObjectFrame:
+    """The frame of measured camera-frame points (N, 3) (module docstring); with several views
+    (``front_filled`` False) the back was seen, and the box is the points' trimmed box."""
     if len(points) < 4 or not np.isfinite(points).all():
         raise ValueError(f"a frame needs at least 4 finite measured points, got {len(points)}")
     unit_up, source = resolve_up(up, settings)
-    T = _fitted(points, unit_up, np.median(points, axis=0), lambda q: _front_filled_box(q, settings.trim),
-                settings.extent)
+    box = _front_filled_box if front_filled else _trimmed_box
+    T = _fitted(points, unit_up, np.median(points, axis=0), lambda q: box(q, settings.trim), settings.extent)
     return ObjectFrame(T, unit_up, source)
 
 

@@ -9,8 +9,13 @@ The folder format::
       mask.png       optional: 8-bit, non-zero on the object
       camera.json    {"K": [[fx, 0, cx], [0, fy, cy], [0, 0, 1]],
                       "depth_scale": 0.001,            (only for depth.png)
-                      "up": [0, -1, 0]}                (optional: gravity "up" in camera axes,
+                      "up": [0, -1, 0],                (optional: gravity "up" in camera axes,
                                                         OpenCV x right, y down, z forward)
+                   "cam_to_world": 4x4}             (optional for one view, required in views/:
+                                                        the camera's rigid pose, metres)
+
+Several views of one object are sub-folders of `views/`, each such a folder with its
+`cam_to_world` (stages.capture.multiview reads them).
 
 A simulated capture may also hold `ground_truth.json` and `ground_truth.ply`; `read_capture`
 never opens them, only `read_ground_truth` does, so a reconstruction cannot see the answer.
@@ -43,7 +48,9 @@ DEPTH_PNG = "depth.png"
 MASK_FILE = "mask.png"
 CAMERA_FILE = "camera.json"
 GROUND_TRUTH_FILE = "ground_truth.json"
-CAMERA_KEYS = ("K", "depth_scale", "up")
+CAMERA_KEYS = ("K", "depth_scale", "up", "cam_to_world")
+RIGID_TOLERANCE = 1e-3
+"""cam_to_world's rotation may differ from orthonormal by this much per entry (float32 poses)."""
 
 MAX_MEDIAN_DEPTH_M = 20.0
 """A median valid depth above this (metres) means the depth is not in metres."""
@@ -119,6 +126,7 @@ class Capture:
         dropped_negative_depth: negative depth pixels set to 0.
         notes: human-readable remarks on what the reader decided (ignored keys or alpha,
             how the mask was found).
+        cam_to_world: (4, 4) rigid camera-to-world pose (metres) from camera.json, or None.
     """
 
     folder: Path
@@ -134,6 +142,7 @@ class Capture:
     dropped_nonfinite_depth: int = 0
     dropped_negative_depth: int = 0
     notes: tuple[str, ...] = field(default_factory=tuple)
+    cam_to_world: np.ndarray | None = None
 
     @property
     def height(self) -> int:
@@ -158,14 +167,18 @@ class GroundTruth:
         object_to_camera: (4, 4) similarity mapping the canonical cube [-0.5, 0.5]^3 to the
             camera frame in metres (p_cam = s R p_can + t).
         scale: its scale factor s (metres per canonical unit).
-        mesh_path: the ground-truth mesh in camera-frame metres, or None when not written.
+        mesh_path: the ground-truth mesh in metres in the frame reconstructions are written in
+            (the camera frame of one view; the world frame of `cam_to_world` for views/), or None.
         info: the whole ground_truth.json (source mesh, pose, sensor settings, seed, ...).
+        object_to_world: (4, 4) the same similarity into the world frame of `cam_to_world`
+            (object_to_camera for a single view without one).
     """
 
     object_to_camera: np.ndarray
     scale: float
     mesh_path: Path | None
     info: dict
+    object_to_world: np.ndarray | None = None
 
 
 def read_capture(folder: str | Path, find_object: bool = True, rule: ObjectRule = ObjectRule()) -> Capture:
@@ -190,7 +203,8 @@ def read_capture(folder: str | Path, find_object: bool = True, rule: ObjectRule 
     mask, source = _object_mask(folder, depth_path, mask, alpha, depth, K, find_object, rule, notes)
     return Capture(folder=folder, name=folder.name, rgb=rgb, depth=depth, mask=mask, K=K, up=camera.get("up"),
                    mask_source=source, depth_file=depth_path.name, depth_scale=camera.get("depth_scale"),
-                   dropped_nonfinite_depth=dropped[0], dropped_negative_depth=dropped[1], notes=tuple(notes))
+                   dropped_nonfinite_depth=dropped[0], dropped_negative_depth=dropped[1], notes=tuple(notes),
+                   cam_to_world=camera.get("cam_to_world"))
 
 
 def capture_points(capture: Capture) -> tuple[np.ndarray, np.ndarray]:
@@ -216,8 +230,10 @@ def read_ground_truth(folder: str | Path) -> GroundTruth:
         raise CaptureError(path, f"needs object_to_camera (4x4) and scale: {exc}") from exc
     if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not scale > 0:
         raise CaptureError(path, f"object_to_camera must be a finite 4x4 and scale > 0, got {T.shape}, {scale}")
-    mesh = info.get("mesh_in_camera")
-    return GroundTruth(object_to_camera=T, scale=scale, mesh_path=None if mesh is None else Path(folder) / mesh, info=info)
+    mesh = info.get("mesh_in_world", info.get("mesh_in_camera"))
+    world = np.asarray(info.get("object_to_world", T), dtype=np.float64)
+    return GroundTruth(object_to_camera=T, scale=scale, mesh_path=None if mesh is None else Path(folder) / mesh,
+                       info=info, object_to_world=world)
 
 
 # Files --------------------------------------------------------------------------------------
@@ -263,7 +279,7 @@ def _open_image(path: Path) -> Image.Image:
 
 
 def _read_camera_json(path: Path, depth_path: Path, notes: list[str]) -> dict:
-    """K, depth_scale (depth.png only) and up, validated."""
+    """K, depth_scale (depth.png only), up and cam_to_world, validated."""
     data = _read_json(path)
     ignored = sorted(set(data) - set(CAMERA_KEYS))
     if ignored:
@@ -271,7 +287,7 @@ def _read_camera_json(path: Path, depth_path: Path, notes: list[str]) -> dict:
     if "K" not in data:
         raise CaptureError(path, 'no "K" (3x3 intrinsics [[fx, 0, cx], [0, fy, cy], [0, 0, 1]])')
     return {"K": _parse_K(path, data["K"]), "depth_scale": _parse_depth_scale(path, data.get("depth_scale"), depth_path),
-            "up": _parse_up(path, data.get("up"))}
+            "up": _parse_up(path, data.get("up")), "cam_to_world": _parse_cam_to_world(path, data.get("cam_to_world"))}
 
 
 def _number_array(path: Path, key: str, value: object) -> np.ndarray:
@@ -327,6 +343,25 @@ def _parse_up(path: Path, value: object) -> np.ndarray | None:
     if norm < 1e-9:
         raise CaptureError(path, f'"up" must not be zero, got {value!r}')
     return up / norm
+
+
+def _parse_cam_to_world(path: Path, value: object) -> np.ndarray | None:
+    """A rigid 4x4 pose (rotation orthonormal to RIGID_TOLERANCE, det +1, last row [0, 0, 0, 1]),
+    its rotation re-orthonormalised; or None."""
+    if value is None:
+        return None
+    T = _number_array(path, "cam_to_world", value)
+    if T.shape != (4, 4):
+        raise CaptureError(path, f'"cam_to_world" must be 4x4, got shape {T.shape}')
+    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0]):
+        raise CaptureError(path, f'"cam_to_world" last row must be [0, 0, 0, 1], got {T[3].tolist()}')
+    R = T[:3, :3]
+    if np.abs(R.T @ R - np.eye(3)).max() > RIGID_TOLERANCE or np.linalg.det(R) < 0:
+        raise CaptureError(path, '"cam_to_world" must be a rigid pose (a rotation, no scale or mirror, and a '
+                                 f"translation in metres), got rotation {R.tolist()}")
+    u, _, vt = np.linalg.svd(R)
+    T[:3, :3] = u @ vt
+    return T
 
 
 def _check_principal_point(path: Path, K: np.ndarray, width: int, height: int) -> None:

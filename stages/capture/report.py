@@ -1,5 +1,7 @@
 """How well a camera-frame reconstruction explains its capture: depth residual, silhouette, coverage.
 
+With several views each view is compared in its own camera frame and the metrics pool their pixels.
+
 The reconstruction is ray-cast from the capture camera, one ray per pixel centre (the
 rasteriser's depth is read off the pixel centre, a bias on slanted surfaces). On the measured
 object pixels (mask and a depth reading) it covers, the depth residual is its z minus the
@@ -111,15 +113,50 @@ def fitted_depth_scale(comparison: DepthComparison, depth: np.ndarray, limit: fl
     return float(np.clip(ratio, 1 / (1 + limit), 1 + limit))
 
 
+def pixel_rays(K: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """(N, 3) camera-frame rays of pixel centres, z = 1."""
+    return np.stack([(cols + 0.5 - K[0, 2]) / K[0, 0], (rows + 0.5 - K[1, 2]) / K[1, 1], np.ones(len(rows))], axis=1)
+
+
+def fitted_centre_scale(comparisons: list[DepthComparison], depths: list[np.ndarray], Ks: list[np.ndarray],
+                        centres: list[np.ndarray], limit: float, min_pixels: int = 10) -> float:
+    """The scale about the object's centre that best puts the reconstruction on the measured
+    depth of several views: the median, over every view's covered measured pixels, of the
+    measured point's distance to the centre over the reconstruction's (exact for a sphere about
+    the centre), kept within [1 / (1 + limit), 1 + limit]; 1 with fewer than ``min_pixels``.
+    ``centres`` are the object's centre in each view's camera frame."""
+    ratios = []
+    for comparison, depth, K, centre in zip(comparisons, depths, Ks, centres):
+        rows, cols = np.nonzero(np.isfinite(comparison.residual))
+        rays = pixel_rays(K, rows, cols)
+        measured = depth[rows, cols][:, None] * rays
+        rendered = (depth[rows, cols] + comparison.residual[rows, cols])[:, None] * rays
+        reconstructed = np.maximum(np.linalg.norm(rendered - centre, axis=1), 1e-12)
+        ratios.append(np.linalg.norm(measured - centre, axis=1) / reconstructed)
+    ratios = np.concatenate(ratios)
+    if len(ratios) < min_pixels:
+        return 1.0
+    return float(np.clip(np.median(ratios), 1 / (1 + limit), 1 + limit))
+
+
 def metrics_of(comparison: DepthComparison, mask: np.ndarray) -> dict[str, float]:
-    """The report's metrics (module docstring); residual statistics only when some pixel has one."""
-    c = comparison
-    union = (c.silhouette | mask).sum()
-    values = c.residual[np.isfinite(c.residual)]
-    metrics = {"silhouette_iou": float((c.silhouette & mask).sum() / union) if union else 1.0,
-               "coverage": float((np.abs(values) <= c.tolerance_m).sum() / max(int(c.measured.sum()), 1)),
-               "coverage_tolerance_m": c.tolerance_m, "measured_pixels": float(c.measured.sum()),
-               "empty": float(not c.silhouette.any())}
+    """The report's metrics of one view (module docstring)."""
+    return pooled_metrics([comparison], [mask])
+
+
+def pooled_metrics(comparisons: list[DepthComparison], masks: list[np.ndarray]) -> dict[str, float]:
+    """The report's metrics over the pixels of every view together (module docstring): the
+    silhouette IoU is the views' summed intersections over their summed unions, coverage and
+    residuals count every measured pixel once; residual statistics only when some pixel has one."""
+    union = sum(int((c.silhouette | m).sum()) for c, m in zip(comparisons, masks))
+    inter = sum(int((c.silhouette & m).sum()) for c, m in zip(comparisons, masks))
+    values = np.concatenate([c.residual[np.isfinite(c.residual)] for c in comparisons])
+    measured = sum(int(c.measured.sum()) for c in comparisons)
+    tolerance = comparisons[0].tolerance_m
+    metrics = {"silhouette_iou": float(inter / union) if union else 1.0,
+               "coverage": float((np.abs(values) <= tolerance).sum() / max(measured, 1)),
+               "coverage_tolerance_m": tolerance, "measured_pixels": float(measured),
+               "empty": float(not any(c.silhouette.any() for c in comparisons))}
     if len(values):
         metrics |= {"depth_residual_median_m": float(np.median(np.abs(values))),
                     "depth_residual_mean_m": float(np.mean(np.abs(values))),
@@ -185,6 +222,17 @@ def overlay_image(rgb: np.ndarray, mask: np.ndarray, comparison: DepthComparison
     legend = _titled(np.repeat(bar[None], BAR_HEIGHT, axis=0),
                      f"reconstruction - measured z: -{mm:.3g} mm (blue) .. +{mm:.3g} mm (red); black: not reconstructed")
     return np.concatenate([row, legend], axis=0)
+
+
+def stacked(images: list[np.ndarray], titles: list[str]) -> np.ndarray:
+    """Images one above the other, each under its title, padded with white to the widest
+    (one image: itself, untitled)."""
+    if len(images) == 1:
+        return images[0]
+    width = max(image.shape[1] for image in images)
+    rows = [_titled(np.pad(image, ((0, 0), (0, width - image.shape[1]), (0, 0)), constant_values=255), title)
+            for image, title in zip(images, titles)]
+    return np.concatenate(rows, axis=0)
 
 def chamfer_to_truth(mesh: trimesh.Trimesh | None, truth: trimesh.Trimesh, num_points: int,
                      seed: int = 0) -> float | None:

@@ -11,6 +11,15 @@ depth.npy or depth.png, camera.json) plus `ground_truth.json` and `ground_truth.
   included), seed, attempts (placements tried) and sensor_dropped (pixels each rule removed).
 - ground_truth.ply: the normalised mesh placed by object_to_camera (geometry only, metres).
 
+With `views` > 1 the folder holds `views/view<k>/` (each: rgb.png, mask.png, depth, camera.json
+with `cam_to_world`) and no single view's files; view 0 is the placement below and view k is
+it turned about gravity through the object's centre by k x azimuth_spread_deg / views (plus up
+to azimuth_jitter_deg), so elevation, distance and up are shared. The world frame is gravity-
+aligned, turned by a random yaw and shifted by up to 1 m; ground_truth.json then also holds
+object_to_world, mesh_in_world (ground_truth.ply is in the world frame) and each view's
+object_to_camera, cam_to_world and sensor_dropped (object_to_camera is view 0's). A placement
+is redrawn when any view breaks a framing rule.
+
 Placement (world z is gravity "up"): the canonical object stands upright, turned by a uniform
 yaw about gravity and tilted by at most max_tilt_deg about a random horizontal axis; its
 largest side is uniform in size_range (metres); the camera looks at it from an elevation in
@@ -62,6 +71,7 @@ from scipy.spatial.transform import Rotation
 
 from stages.atomic import atomic_write_bytes, atomic_write_json, fsync_dir
 from stages.capture.io import CAMERA_FILE, DEPTH_NPY, DEPTH_PNG, GROUND_TRUTH_FILE, MASK_FILE, RGB_FILE
+from stages.capture.multiview import VIEWS_DIR
 from stages.datasets.meshing import load_mesh, normalize_to_canonical
 from stages.rendering.cameras import Camera, look_at
 
@@ -160,6 +170,10 @@ class CaptureSettings:
         depth_scale: metres per depth.png unit.
         background: RGB in [0, 1] behind the object in the photo.
         sensor: the depth sensor.
+        views: cameras (1: a single-view folder; more: views/view<k>/ with cam_to_world each).
+        azimuth_spread_deg: view k > 0 is view 0 turned about gravity through the object's centre
+            by k x azimuth_spread_deg / views, plus...
+        azimuth_jitter_deg: ...a uniform jitter of at most this.
     """
 
     width: int = 320
@@ -181,6 +195,9 @@ class CaptureSettings:
     depth_scale: float = 0.001
     background: tuple[float, float, float] = (1.0, 1.0, 1.0)
     sensor: SensorModel = field(default_factory=SensorModel)
+    views: int = 1
+    azimuth_spread_deg: float = 360.0
+    azimuth_jitter_deg: float = 10.0
 
     def __post_init__(self) -> None:
         """Validate the settings (ValueError naming the field)."""
@@ -191,6 +208,9 @@ class CaptureSettings:
             raise ValueError(f"depth_format must be one of {DEPTH_FORMATS}, got {self.depth_format!r}")
         if not self.depth_scale > 0 or self.max_tries < 1:
             raise ValueError(f"depth_scale must be > 0 and max_tries >= 1, got {self.depth_scale}, {self.max_tries}")
+        if self.views < 1 or self.azimuth_jitter_deg < 0:
+            raise ValueError(f"views must be >= 1 and azimuth_jitter_deg >= 0, got {self.views}, "
+                             f"{self.azimuth_jitter_deg}")
         for name in ("size_range", "distance_range", "fill_range", "elevation_range_deg"):
             _check_pair(name, getattr(self, name), 1e-9 if name != "elevation_range_deg" else -90.0)
 
@@ -216,6 +236,7 @@ class Placement:
         roll_deg: camera roll about its optical axis.
         offset_px: (2,) image shift of the object's centre from the principal point.
         up: (3,) gravity "up" in camera axes.
+        gravity_to_camera: (3, 3) rotation from the gravity frame (z up) to camera axes.
     """
 
     object_to_camera: np.ndarray
@@ -228,6 +249,7 @@ class Placement:
     roll_deg: float
     offset_px: np.ndarray
     up: np.ndarray
+    gravity_to_camera: np.ndarray
 
     def to_json(self) -> dict:
         """The pose part of ground_truth.json."""
@@ -379,7 +401,8 @@ def sample_placement(settings: CaptureSettings, rng: np.random.Generator) -> Pla
     T[:3, :3] = scale * world_to_camera @ object_rotation
     T[:3, 3] = [offset[0] * distance / settings.focal, offset[1] * distance / settings.focal, distance]
     return Placement(object_to_camera=T, scale=scale, size_m=size, distance_m=distance, elevation_deg=elevation,
-                     yaw_deg=yaw, tilt_deg=tilt, roll_deg=roll, offset_px=offset, up=world_to_camera[:, 2].copy())
+                     yaw_deg=yaw, tilt_deg=tilt, roll_deg=roll, offset_px=offset, up=world_to_camera[:, 2].copy(),
+                     gravity_to_camera=world_to_camera)
 
 
 def _in_frame(vertices: np.ndarray, settings: CaptureSettings) -> bool:
@@ -407,26 +430,64 @@ def ray_cast_depth(mesh: trimesh.Trimesh, K: np.ndarray, width: int, height: int
     return depth.reshape(height, width), incidence.reshape(height, width)
 
 
-@dataclass
-class _Shot:
-    """A placement that passed the framing rules, with its ray-cast mask and sensor reading
-    (the photo is rendered once a shot is kept)."""
+def _rigid(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    """The 4x4 of a rotation and a translation."""
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = rotation, translation
+    return T
 
-    placement: Placement
+
+def _about_gravity(angle_deg: float) -> np.ndarray:
+    """The rotation about the gravity (z) axis by an angle."""
+    return Rotation.from_rotvec([0.0, 0.0, math.radians(angle_deg)]).as_matrix()
+
+
+def view_poses(placement: Placement, settings: CaptureSettings,
+               rng: np.random.Generator) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
+    """Every view's object_to_camera and cam_to_world, and object_to_world: view 0 is the
+    placement; view k turns it about gravity through the object's centre (module docstring); the
+    world frame is the gravity frame turned by a uniform yaw and shifted by up to 1 m (so that
+    nothing may assume the world is a camera's frame)."""
+    R = placement.gravity_to_camera
+    cam0_to_gravity = _rigid(R.T, -R.T @ placement.object_to_camera[:3, 3])
+    object_to_gravity = cam0_to_gravity @ placement.object_to_camera
+    shift = rng.uniform([-1.0, -1.0, 0.0], [1.0, 1.0, 1.0])
+    world_from_gravity = _rigid(_about_gravity(rng.uniform(0.0, 360.0)), shift)
+    step = settings.azimuth_spread_deg / settings.views
+    angles = [0.0] + [k * step + rng.uniform(-1.0, 1.0) * settings.azimuth_jitter_deg for k in range(1, settings.views)]
+    cams = [_rigid(_about_gravity(a), np.zeros(3)) @ cam0_to_gravity for a in angles]
+    return ([np.linalg.inv(c) @ object_to_gravity for c in cams], [world_from_gravity @ c for c in cams],
+            world_from_gravity @ object_to_gravity)
+
+
+@dataclass
+class _View:
+    """One camera's view of a placed object: its pose, the mesh in its camera frame, the
+    ray-cast mask and the sensor's reading."""
+
+    object_to_camera: np.ndarray
+    cam_to_world: np.ndarray | None
     mesh: trimesh.Trimesh
     mask: np.ndarray
     sensor: SensorOutput
+
+
+@dataclass
+class _Shot:
+    """A placement whose every view passed the framing rules (photos are rendered once a shot
+    is kept); object_to_world only with several views."""
+
+    placement: Placement
+    views: list[_View]
+    object_to_world: np.ndarray | None = None
     attempt: int = 0
 
 
-def _try_placement(canonical: trimesh.Trimesh, settings: CaptureSettings, pose_rng: np.random.Generator,
-                   sensor_rng: np.random.Generator) -> _Shot | str:
-    """One placement with its reading, or why it was rejected."""
-    placement = sample_placement(settings, pose_rng)
-    if placement is None:
-        return "no distance fits the size"
+def _try_view(canonical: trimesh.Trimesh, object_to_camera: np.ndarray, cam_to_world: np.ndarray | None,
+              settings: CaptureSettings, sensor_rng: np.random.Generator) -> _View | str:
+    """One camera's view with its reading, or why it was rejected."""
     placed = canonical.copy()
-    placed.apply_transform(placement.object_to_camera)
+    placed.apply_transform(object_to_camera)
     if not _in_frame(placed.vertices, settings):
         return "leaves the image"
     depth, incidence = ray_cast_depth(placed, settings.K, settings.width, settings.height)
@@ -435,15 +496,35 @@ def _try_placement(canonical: trimesh.Trimesh, settings: CaptureSettings, pose_r
     reading = apply_sensor(depth, settings.K, settings.sensor, sensor_rng, incidence)
     if (reading.depth > 0).sum() < settings.min_pixels / 2:
         return "too few depth readings"
-    return _Shot(placement, placed, depth > 0, reading)
+    return _View(object_to_camera, cam_to_world, placed, depth > 0, reading)
+
+
+def _try_placement(canonical: trimesh.Trimesh, settings: CaptureSettings, pose_rng: np.random.Generator,
+                   sensor_rng: np.random.Generator, layout_rng: np.random.Generator) -> _Shot | str:
+    """One placement with every view's reading, or why it was rejected."""
+    placement = sample_placement(settings, pose_rng)
+    if placement is None:
+        return "no distance fits the size"
+    if settings.views == 1:
+        poses, worlds, object_to_world = [placement.object_to_camera], [None], None
+    else:
+        poses, worlds, object_to_world = view_poses(placement, settings, layout_rng)
+    views = []
+    for k, (pose, world) in enumerate(zip(poses, worlds)):
+        view = _try_view(canonical, pose, world, settings, sensor_rng)
+        if isinstance(view, str):
+            return view if k == 0 else f"view {k} {view}"
+        views.append(view)
+    return _Shot(placement, views, object_to_world)
 
 
 def _shoot(canonical: trimesh.Trimesh, settings: CaptureSettings, seed: int) -> _Shot:
-    """Draw placements until one frames the object well (PlacementError after max_tries)."""
+    """Draw placements until one frames the object well in every view (PlacementError after max_tries)."""
     pose_rng, sensor_rng = np.random.default_rng([seed, 0]), np.random.default_rng([seed, 1])
+    layout_rng = np.random.default_rng([seed, 2])
     reasons: dict[str, int] = {}
     for attempt in range(1, settings.max_tries + 1):
-        shot = _try_placement(canonical, settings, pose_rng, sensor_rng)
+        shot = _try_placement(canonical, settings, pose_rng, sensor_rng, layout_rng)
         if isinstance(shot, _Shot):
             shot.attempt = attempt
             return shot
@@ -453,12 +534,12 @@ def _shoot(canonical: trimesh.Trimesh, settings: CaptureSettings, seed: int) -> 
                          "or enlarge the image")
 
 
-def _photo(shot: _Shot, settings: CaptureSettings) -> np.ndarray:
-    """The rendered RGB photo of the placed mesh (its colours or texture)."""
+def _photo(view: _View, settings: CaptureSettings) -> np.ndarray:
+    """The rendered RGB photo of a view's placed mesh (its colours or texture)."""
     from stages.rendering.render import render_mesh
 
     camera = Camera(settings.K, np.eye(4), settings.width, settings.height)
-    return render_mesh(shot.mesh, camera, settings.background).rgb
+    return render_mesh(view.mesh, camera, settings.background).rgb
 
 
 # Writing ------------------------------------------------------------------------------------
@@ -521,31 +602,59 @@ def _write_depth(folder: Path, depth: np.ndarray, settings: CaptureSettings) -> 
     atomic_write_bytes(folder / DEPTH_PNG, _png_bytes(np.where(units <= 65535, units, 0).astype(np.uint16)))
 
 
-def _camera_json(shot: _Shot, settings: CaptureSettings) -> dict:
-    """The camera.json content."""
+def _camera_json(shot: _Shot, view: _View, settings: CaptureSettings) -> dict:
+    """A view's camera.json content."""
     data = {"K": settings.K.tolist(), "up": shot.placement.up.tolist()}
+    if view.cam_to_world is not None:
+        data["cam_to_world"] = view.cam_to_world.tolist()
     if settings.depth_format == "png":
         data["depth_scale"] = settings.depth_scale
     return data
 
 
 def _ground_truth_json(shot: _Shot, settings: CaptureSettings, seed: int, source: str | None) -> dict:
-    """The ground_truth.json content."""
-    p = shot.placement
-    return {"mesh": source, "mesh_in_camera": GROUND_TRUTH_MESH, "object_to_camera": p.object_to_camera.tolist(),
+    """The ground_truth.json content (with several views: the world pose and each view's)."""
+    p, first = shot.placement, shot.views[0]
+    data = {"mesh": source, "mesh_in_camera": GROUND_TRUTH_MESH, "object_to_camera": first.object_to_camera.tolist(),
             "scale": p.scale, "size_m": p.size_m, "extent": settings.extent, "pose": p.to_json(),
             "settings": json.loads(json.dumps(dataclasses.asdict(settings))), "seed": seed, "attempts": shot.attempt,
-            "sensor_dropped": shot.sensor.dropped}
+            "sensor_dropped": first.sensor.dropped}
+    if shot.object_to_world is None:
+        return data
+    del data["mesh_in_camera"]
+    views = [{"view": view_name(k), "object_to_camera": v.object_to_camera.tolist(),
+              "cam_to_world": v.cam_to_world.tolist(), "sensor_dropped": v.sensor.dropped}
+             for k, v in enumerate(shot.views)]
+    return {**data, "mesh_in_world": GROUND_TRUTH_MESH, "object_to_world": shot.object_to_world.tolist(),
+            "views": views}
 
 
-def _write_capture(folder: Path, shot: _Shot, rgb: np.ndarray, settings: CaptureSettings, seed: int,
-                   source: str | None) -> None:
-    """Every file of the capture folder."""
+def view_name(index: int) -> str:
+    """The folder name of simulated view ``index`` under views/."""
+    return f"view{index}"
+
+
+def _write_view(folder: Path, shot: _Shot, view: _View, rgb: np.ndarray, settings: CaptureSettings) -> None:
+    """One view's rgb.png, mask.png, depth and camera.json."""
+    folder.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(folder / RGB_FILE, _png_bytes(rgb))
-    atomic_write_bytes(folder / MASK_FILE, _png_bytes(shot.mask.astype(np.uint8) * 255))
-    _write_depth(folder, shot.sensor.depth, settings)
-    atomic_write_json(folder / CAMERA_FILE, _camera_json(shot, settings))
-    geometry = trimesh.Trimesh(shot.mesh.vertices, shot.mesh.faces, process=False)
+    atomic_write_bytes(folder / MASK_FILE, _png_bytes(view.mask.astype(np.uint8) * 255))
+    _write_depth(folder, view.sensor.depth, settings)
+    atomic_write_json(folder / CAMERA_FILE, _camera_json(shot, view, settings))
+
+
+def _write_capture(folder: Path, shot: _Shot, photos: list[np.ndarray], settings: CaptureSettings, seed: int,
+                   source: str | None) -> None:
+    """Every file of the capture folder: one view's files, or views/view<k>/ for several; the
+    ground truth (its mesh in the camera frame, or in the world frame with several views)."""
+    if shot.object_to_world is None:
+        _write_view(folder, shot, shot.views[0], photos[0], settings)
+        mesh = shot.views[0].mesh
+    else:
+        for k, (view, rgb) in enumerate(zip(shot.views, photos)):
+            _write_view(folder / VIEWS_DIR / view_name(k), shot, view, rgb, settings)
+        mesh = shot.views[0].mesh.copy().apply_transform(shot.views[0].cam_to_world)
+    geometry = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
     atomic_write_bytes(folder / GROUND_TRUTH_MESH, geometry.export(file_type="ply"))
     atomic_write_json(folder / GROUND_TRUTH_FILE, _ground_truth_json(shot, settings, seed, source))
 
@@ -563,9 +672,9 @@ def simulate_capture(mesh: str | Path | trimesh.Trimesh, out_dir: str | Path,
     source = None if isinstance(mesh, trimesh.Trimesh) else str(Path(mesh).resolve())
     loaded = mesh if isinstance(mesh, trimesh.Trimesh) else load_mesh(mesh)
     shot = _shoot(normalize_to_canonical(loaded, settings.extent), settings, seed)
-    rgb = _photo(shot, settings)
+    photos = [_photo(view, settings) for view in shot.views]
     with _staged_folder(out_dir, overwrite) as tmp:
-        _write_capture(tmp, shot, rgb, settings, seed, source)
+        _write_capture(tmp, shot, photos, settings, seed, source)
     return out_dir
 
 

@@ -1,11 +1,12 @@
 """RGB-D captures as a dataset (`dataset=captures dataset.root=DIR`): one object per capture folder.
 
 `root` is one capture folder (it holds a capture file: rgb.png, depth.npy, depth.png, mask.png or
-camera.json) or a folder whose non-hidden sub-folders holding a capture file are the captures,
-in name order (the format: stages.capture.io). Every capture is read and validated before any
-work (CaptureError naming the file). An object's id is its folder's name, its fingerprint the
-sha256 of its capture files' names and bytes (never the simulator's ground_truth files, which a
-reconstruction must not see), and `load()` returns the validated `Capture` instead of a mesh:
+camera.json, or a `views/` folder of views) or a folder whose non-hidden sub-folders holding one
+are the captures, in name order (the format: stages.capture.io, stages.capture.multiview). Every
+capture is read and validated before any work (CaptureError naming the file). An object's id is
+its folder's name, its fingerprint the sha256 of its capture files' names and bytes, those of
+every view (never the simulator's ground_truth files, which a reconstruction must not see), and
+`load()` returns the validated `CaptureSet` instead of a mesh:
 these objects run through the capture graph (`graph: capture`, pipeline/capture_graph.py).
 """
 from __future__ import annotations
@@ -15,17 +16,17 @@ from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
-from stages.capture.io import (CAMERA_FILE, DEPTH_NPY, DEPTH_PNG, MASK_FILE, RGB_FILE, CaptureError,
-                               MissingCaptureFile, read_capture)
+from stages.capture.io import CaptureError, MissingCaptureFile
+from stages.capture.multiview import VIEW_FILES, VIEWS_DIR, has_views, read_capture_set
 from stages.datasets.loaders import Dataset, ObjectSpec
 
-CAPTURE_FILES = (RGB_FILE, DEPTH_NPY, DEPTH_PNG, MASK_FILE, CAMERA_FILE)
+CAPTURE_FILES = VIEW_FILES
 CAPTURE_GRAPH = "capture"
 
 
 def is_capture_folder(folder: Path) -> bool:
-    """Whether a folder holds any capture file."""
-    return any((folder / name).is_file() for name in CAPTURE_FILES)
+    """Whether a folder holds any capture file or a `views/` folder."""
+    return has_views(folder) or any((folder / name).is_file() for name in CAPTURE_FILES)
 
 
 def capture_folders(root: str | Path) -> list[Path]:
@@ -38,24 +39,26 @@ def capture_folders(root: str | Path) -> list[Path]:
     folders = sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".") and is_capture_folder(p))
     if not folders:
         raise CaptureError(root, "neither a capture folder nor a folder of capture folders "
-                                 f"(no {', '.join(CAPTURE_FILES)} in it or in a sub-folder)")
+                                 f"(no {', '.join(CAPTURE_FILES)} or {VIEWS_DIR}/ in it or in a sub-folder)")
     return folders
 
 
 def capture_fingerprint(folder: Path) -> str:
-    """sha256 of the names and bytes of a capture's files (ground truth excluded)."""
+    """sha256 of the names and bytes of a capture's files and of its views' (ground truth excluded)."""
     digest = hashlib.sha256()
-    for name in CAPTURE_FILES:
-        if (folder / name).is_file():
-            digest.update(name.encode())
-            digest.update((folder / name).read_bytes())
+    views = sorted(p for p in (folder / VIEWS_DIR).iterdir() if p.is_dir()) if has_views(folder) else []
+    for view in [folder, *views]:
+        for name in CAPTURE_FILES:
+            if (view / name).is_file():
+                digest.update(str((view / name).relative_to(folder)).encode())
+                digest.update((view / name).read_bytes())
     return digest.hexdigest()
 
 
 def capture_spec(folder: Path) -> ObjectSpec:
     """One validated capture as an object whose `load()` reads it again."""
-    read_capture(folder)
-    return ObjectSpec(folder.resolve().name, capture_fingerprint(folder), partial(read_capture, folder))
+    read_capture_set(folder)
+    return ObjectSpec(folder.resolve().name, capture_fingerprint(folder), partial(read_capture_set, folder))
 
 
 @dataclass

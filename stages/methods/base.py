@@ -82,7 +82,13 @@ def view_batch(objects: list[ObjectInputs], j: int, with_pointmap: bool) -> View
 
 
 def conditions(backbone: Backbone, objects: list[ObjectInputs], num_views: int, pointmap: bool) -> list:
-    """The backbone's conditioning of views 0 .. num_views - 1 of every object."""
+    """The backbone's conditioning of views 0 .. num_views - 1 of every object (all of them
+    must have that many; ValueError naming the objects' view counts otherwise)."""
+    counts = sorted({len(o.cameras) for o in objects})
+    if counts[0] < num_views:
+        raise ValueError(f"conditioning on {num_views} views per object, but these objects have {counts} views; "
+                         "a batch fusing views needs the same count in every object (captures: give each the same "
+                         "number of views, or lower captures.max_views)")
     return [backbone.condition(view_batch(objects, j, pointmap)) for j in range(num_views)]
 
 

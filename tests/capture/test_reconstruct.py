@@ -3,7 +3,6 @@ capture graph, bad input surfacing as one error line, and `python -m pipeline.re
 end to end (outputs, MLflow run, a second call recomputing nothing)."""
 from __future__ import annotations
 
-import json
 import shutil
 from pathlib import Path
 
@@ -16,9 +15,8 @@ from pipeline.capture_graph import OBSERVE, RESULT, capture_graph
 from stages.capture.io import CaptureError, MissingCaptureFile, capture_points, read_capture, read_ground_truth
 from stages.capture.report import box_diagonal, compare_depth, fitted_depth_scale, metrics_of, overlay_image
 from stages.capture.simulate import SensorModel, simulate_capture
-from stages.capture_result import WRITES
 from stages.datasets.captures import Captures, capture_fingerprint, capture_folders
-from tests.capture.util import small_settings, write_capture
+from tests.capture.util import DEBUG_RECONSTRUCT, reconstruct_debug, small_settings, write_capture
 from tests.conftest import compose_config, run_pipeline, tracked_runs
 
 BLOB = trimesh.creation.icosphere(3).apply_scale([1.0, 0.8, 0.6])
@@ -83,7 +81,7 @@ def test_captures_dataset_lists_folders_and_ignores_ground_truth(exact, tmp_path
     assert [p.name for p in capture_folders(root / "b")] == ["b"]
     specs = Captures(root=str(root)).load()
     assert [s.object_id for s in specs] == ["a", "b"]
-    assert specs[1].load().mask_source == "mask.png"
+    assert specs[1].load().reference.mask_source == "mask.png"
     before = capture_fingerprint(root / "b")
     (root / "b" / "ground_truth.json").write_text("{}")
     assert capture_fingerprint(root / "b") == before
@@ -105,7 +103,11 @@ def test_capture_graph_rounds_and_prior_branch(tmp_path):
     assert names.index("capture_refine2") < names.index("sample") and "decode_round1" in names
     assert graph.results == {"": RESULT, "prior_": f"{RESULT}_prior"}
     assert graph.node(f"{RESULT}_prior").upstream["render_observations"] == "capture_refine2"
-    assert all(n.replace["observability.num_views"] == 1 for n in graph.nodes)
+    assert all(n.replace["observability.num_views"] == 8 for n in graph.nodes)
+    limited = capture_graph(compose_config(base + ["captures.max_views=2"]))
+    assert all(n.replace["observability.num_views"] == 2 for n in limited.nodes)
+    with pytest.raises(ValueError, match="captures.max_views=0"):
+        capture_graph(compose_config(base + ["captures.max_views=0"]))
     solo = capture_graph(compose_config(base + ["summary.prior_baseline=false"]))
     assert list(solo.results) == [""]
 
@@ -143,12 +145,7 @@ def small_capture(tmp_path_factory) -> Path:
 
 
 def test_reconstruct_end_to_end_and_cached_rerun(small_capture, tmp_path):
-    args = [f"capture={small_capture}", "debug=default", "sampler.steps=4", "guidance.final_steps=2"]
-    proc = run_pipeline(args, tmp_path, module="pipeline.reconstruct")
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    out = tmp_path / "reconstruct" / "ellipsoid"
-    assert sorted(p.name for p in out.iterdir()) == sorted(WRITES)
-    report = json.loads((out / "report.json").read_text())
+    out, report = reconstruct_debug(small_capture, tmp_path)
     for key in ("depth_residual_median_m", "depth_residual_mean_m", "silhouette_iou", "coverage"):
         assert np.isfinite(report[key]), key
     assert np.asarray(report["object_to_camera"]).shape == (4, 4) and report["up_source"] == "camera.json"
@@ -164,7 +161,7 @@ def test_reconstruct_end_to_end_and_cached_rerun(small_capture, tmp_path):
     assert runs.iloc[0]["metrics.silhouette_iou"] == pytest.approx(report["silhouette_iou"])
     assert runs.iloc[0]["metrics.computed.capture_result"] == 1
     first = (out / "report.json").read_bytes()
-    proc = run_pipeline(args, tmp_path, module="pipeline.reconstruct")
+    proc = run_pipeline([f"capture={small_capture}", *DEBUG_RECONSTRUCT], tmp_path, module="pipeline.reconstruct")
     assert proc.returncode == 0, proc.stderr[-3000:]
     last = tracked_runs(tmp_path, "obsguide").sort_values("start_time").iloc[-1]
     computed = [c for c in last.index if c.startswith("metrics.computed.")]

@@ -8,6 +8,8 @@ import numpy as np
 from PIL import Image
 
 from stages.capture.simulate import CaptureSettings, SensorModel
+from stages.capture_result import WRITES
+from tests.conftest import run_pipeline
 
 H, W = 40, 48
 K = [[60.0, 0.0, 24.0], [0.0, 60.0, 20.0], [0.0, 0.0, 1.0]]
@@ -50,3 +52,17 @@ def box_distance(points_cam: np.ndarray, object_to_camera: np.ndarray, half: np.
     outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
     inside = np.minimum(q.max(axis=1), 0.0)
     return scale * np.abs(outside + inside)
+
+
+DEBUG_RECONSTRUCT = ("debug=default", "sampler.steps=4", "guidance.final_steps=2")
+"""A tiny `pipeline.reconstruct` configuration for end-to-end tests."""
+
+
+def reconstruct_debug(capture: Path, tmp_path: Path) -> tuple[Path, dict]:
+    """`python -m pipeline.reconstruct` on a capture under DEBUG_RECONSTRUCT (outputs in
+    tmp_path): its output folder, checked to hold every file, and its report."""
+    proc = run_pipeline([f"capture={capture}", *DEBUG_RECONSTRUCT], tmp_path, module="pipeline.reconstruct")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = tmp_path / "reconstruct" / capture.name
+    assert sorted(p.name for p in out.iterdir()) == sorted(WRITES)
+    return out, json.loads((out / "report.json").read_text())

@@ -3,7 +3,6 @@ all-or-nothing batches and artifact release, without any science."""
 from __future__ import annotations
 
 import json
-import sys
 import types
 from dataclasses import dataclass
 from pathlib import Path

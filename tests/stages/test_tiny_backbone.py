@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
 import torch
 
 from stages.backbones.base import ViewBatch, cfg_combine, grid_to_tokens, time_grid, tokens_to_grid

@@ -1,0 +1,144 @@
+"""A capture of one or several views of one object, in one frame.
+
+A capture folder is either one view (rgb.png, depth, mask.png, camera.json: stages.capture.io)
+or a folder `views/` of such view folders, each camera.json with its rigid `cam_to_world`
+pose (metres)::
+
+    my_capture/
+      views/
+        front/   rgb.png  depth.npy  [mask.png]  camera.json  {"K": ..., "cam_to_world": 4x4, ["up": ...]}
+        left/    ...
+
+The views are taken in name order; the first is the **reference**: its photo conditions the
+backbone and the object's frame is estimated in its camera frame (the other views' points are
+moved there by their poses). Results are written in the **world frame** of `cam_to_world`;
+for one view without a pose that is its camera frame. Gravity `up` may be given by any view
+(in its own camera axes); the views that give it must agree with the first that does within
+`UP_AGREEMENT_DEG`, and their mean is used.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from stages.capture.io import (CAMERA_FILE, DEPTH_NPY, DEPTH_PNG, MASK_FILE, RGB_FILE, Capture, CaptureError,
+                               MissingCaptureFile, ObjectRule, capture_points, read_capture)
+
+VIEWS_DIR = "views"
+VIEW_FILES = (RGB_FILE, DEPTH_NPY, DEPTH_PNG, MASK_FILE, CAMERA_FILE)
+UP_AGREEMENT_DEG = 5.0
+"""Views giving gravity up may disagree by at most this angle (once rotated into one frame)."""
+
+
+@dataclass
+class CaptureSet:
+    """The views of one capture and their poses.
+
+    Fields:
+        folder: the capture folder.
+        name: its name.
+        views: the views (Capture each), the reference first.
+        view_names: their folder names (the capture's own name for a single view).
+    """
+
+    folder: Path
+    name: str
+    views: tuple[Capture, ...]
+    view_names: tuple[str, ...]
+
+    @property
+    def reference(self) -> Capture:
+        """The view whose photo conditions the backbone and whose camera frame holds the frame estimate."""
+        return self.views[0]
+
+    @property
+    def multiview(self) -> bool:
+        """Whether the capture has several views."""
+        return len(self.views) > 1
+
+    def cam_to_world(self, index: int) -> np.ndarray:
+        """View ``index``'s camera-to-world pose (identity for a single view without one)."""
+        pose = self.views[index].cam_to_world
+        return np.eye(4) if pose is None else pose
+
+    def to_reference(self, index: int) -> np.ndarray:
+        """The rigid map from view ``index``'s camera frame to the reference's."""
+        return np.linalg.inv(self.cam_to_world(0)) @ self.cam_to_world(index)
+
+    def in_reference(self, index: int, points: np.ndarray) -> np.ndarray:
+        """View ``index``'s camera-frame points (N, 3) in the reference camera frame."""
+        T = self.to_reference(index)
+        return points @ T[:3, :3].T + T[:3, 3]
+
+    def measured_points(self) -> np.ndarray:
+        """Every view's measured object points (N, 3) in the reference camera frame."""
+        return np.concatenate([self.in_reference(i, capture_points(v)[0]) for i, v in enumerate(self.views)])
+
+    def up(self) -> np.ndarray | None:
+        """Gravity up in reference camera axes: the mean of the views' (rotated), None when none gives one."""
+        given = [self.to_reference(i)[:3, :3] @ v.up for i, v in enumerate(self.views) if v.up is not None]
+        if not given:
+            return None
+        mean = np.mean(given, axis=0)
+        return mean / np.linalg.norm(mean)
+
+    def info(self) -> dict:
+        """The views' names and poses, for the report."""
+        return {"views": list(self.view_names), "cam_to_world": [self.cam_to_world(i).tolist()
+                                                                 for i in range(len(self.views))]}
+
+
+def has_views(folder: Path) -> bool:
+    """Whether a folder holds a `views/` folder of views."""
+    return (folder / VIEWS_DIR).is_dir()
+
+
+def read_capture_set(folder: str | Path, find_object: bool = True, rule: ObjectRule = ObjectRule()) -> CaptureSet:
+    """Read and validate a capture folder of one view or of `views/` (module docstring); every
+    view is checked as `read_capture` checks one, and in `views/` each needs `cam_to_world`.
+    Raises CaptureError naming the file at fault."""
+    folder = Path(folder)
+    if not has_views(folder):
+        capture = read_capture(folder, find_object, rule)
+        return CaptureSet(folder, folder.name, (capture,), (folder.name,))
+    _refuse_mixed(folder)
+    view_folders = _view_folders(folder / VIEWS_DIR)
+    views = tuple(read_capture(view, find_object, rule) for view in view_folders)
+    for view, capture in zip(view_folders, views):
+        if capture.cam_to_world is None:
+            raise CaptureError(view / CAMERA_FILE, 'no "cam_to_world" (the 4x4 rigid camera-to-world pose in metres): '
+                                                   f"every view in {VIEWS_DIR}/ needs one")
+    captures = CaptureSet(folder, folder.name, views, tuple(v.name for v in view_folders))
+    _check_up_agreement(captures, view_folders)
+    return captures
+
+
+def _refuse_mixed(folder: Path) -> None:
+    """A folder with `views/` must not also hold a single view's files (ambiguous)."""
+    present = [name for name in VIEW_FILES if (folder / name).is_file()]
+    if present:
+        raise CaptureError(folder, f"holds both {VIEWS_DIR}/ and a single view's {', '.join(present)}: ambiguous, "
+                                   f"move the single view into {VIEWS_DIR}/<name>/ with a cam_to_world")
+
+
+def _view_folders(views: Path) -> list[Path]:
+    """The non-hidden sub-folders of `views/`, in name order (at least one)."""
+    folders = sorted(p for p in views.iterdir() if p.is_dir() and not p.name.startswith("."))
+    if not folders:
+        raise MissingCaptureFile(views, "holds no view folder (each: rgb.png, depth.npy or depth.png, camera.json)")
+    return folders
+
+
+def _check_up_agreement(captures: CaptureSet, view_folders: list[Path]) -> None:
+    """Views that give gravity up agree with the first that gives it within UP_AGREEMENT_DEG,
+    once in the reference frame (the error names the later view)."""
+    given = [(view, captures.to_reference(i)[:3, :3] @ capture.up)
+             for i, (view, capture) in enumerate(zip(view_folders, captures.views)) if capture.up is not None]
+    for view, up in given[1:]:
+        angle = float(np.degrees(np.arccos(np.clip(up @ given[0][1], -1.0, 1.0))))
+        if angle > UP_AGREEMENT_DEG:
+            raise CaptureError(view / CAMERA_FILE, f'"up" disagrees with {given[0][0].name}\'s by {angle:.1f} degrees '
+                                                   f"(at most {UP_AGREEMENT_DEG}) once rotated by cam_to_world: check "
+                                                   "up and cam_to_world")
