@@ -71,7 +71,10 @@ def test_every_capture_entry_selects_the_capture_guidance(name, overrides):
     """conf/guidance/capture.yaml, selected by dataset=captures, whichever entry point composes it."""
     cfg = compose_config(overrides, name=name)
     assert (cfg.guidance.final_steps, cfg.guidance.final_lr, cfg.guidance.lambda_g) == (100, 300.0, 2048.0)
+    assert cfg.guidance.likelihoods.subvoxel.free_band == 1.5
     assert compose_config([*overrides, "guidance=default"], name=name).guidance.final_steps == 20
+    multiview = compose_config([*overrides, "guidance=capture_multiview"], name=name).guidance
+    assert (multiview.final_steps, multiview.likelihoods.subvoxel.free_band) == (100, 0.5)
 
 
 def test_unknown_key_fails_naming_it():
