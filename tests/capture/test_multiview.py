@@ -22,7 +22,8 @@ from stages.capture.simulate import SensorModel, simulate_capture
 from stages.datasets.captures import Captures, capture_fingerprint, is_capture_folder
 from stages.inputs import views_used
 from stages.rendering.render import render_depths
-from tests.capture.util import reconstruct_debug, small_settings, write_capture
+from tests.capture.util import DEBUG_RECONSTRUCT, reconstruct_debug, small_settings, write_capture
+from tests.conftest import run_pipeline
 
 BLOB = trimesh.creation.icosphere(3).apply_scale([1.0, 0.8, 0.6])
 EXACT = SensorModel(sigma_base=0.0, sigma_quadratic=0.0, quantization="none", holes_mean=0.0)
@@ -210,3 +211,23 @@ def test_reconstruct_a_two_view_capture_in_the_world_frame(noisy2, tmp_path):
     centre = truth.object_to_world[:3, 3]
     assert np.linalg.norm(np.median(mesh.vertices, axis=0) - centre) < 0.5 * truth.info["size_m"]
     assert Image.open(out / "overlay.png").height > 2 * 240
+
+
+def test_fusing_views_needs_the_same_view_count_in_every_object():
+    from types import SimpleNamespace
+
+    from stages.methods.base import conditions
+
+    objects = [SimpleNamespace(cameras=[None, None]), SimpleNamespace(cameras=[None])]
+    with pytest.raises(ValueError, match=r"have \[1, 2\] views"):
+        conditions(None, objects, 2, False)
+
+
+def test_a_multi_view_method_fuses_every_view_of_a_capture(noisy2, tmp_path):
+    proc = run_pipeline([f"capture={noisy2}", *DEBUG_RECONSTRUCT, "method=ours_mv"], tmp_path,
+                        module="pipeline.reconstruct")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads((tmp_path / "reconstruct" / "ellipsoid" / "report.json").read_text())
+    assert report["method"] == "ours_mv" and report["settings"]["observability.num_views"] == 8
+    used = [json.loads(path.read_text()) for path in (tmp_path / "cache" / "sample").rglob("views_used.json")]
+    assert used and set(used) == {2}
