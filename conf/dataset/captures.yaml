@@ -17,7 +17,8 @@ dataset:
   extent: 0.9           # the canonical object's largest side (the backbone's training normalisation)
   objects: null         # optional list of capture names to keep
 captures:
-  max_views: 8          # views of a capture read (the first in name order conditions; all give rays); fewer: all it has
+  max_views: 8          # views of a capture the sampling reads (the first in name order conditions, each gives rays;
+                        # fewer: all it has); the frame estimate and the report use every view
   refine_rounds: 1      # frame re-fits, each after a sampling round in the previous frame (0: the initial estimate only)
   refine_round: 0       # set per node by the capture graph; leave at 0
   depth_fit: 0.1        # the final mesh is scaled about the camera centre onto the measured depth, by at most this
