@@ -26,7 +26,7 @@ from PIL import Image
 
 from pipeline.stage import Stage
 from stages.capture.frame import FrameSettings, ObjectFrame, initial_frame, refined_frame, silhouette_points
-from stages.capture.io import Capture, capture_points
+from stages.capture.io import Capture
 from stages.capture.multiview import CaptureSet
 from stages.capture.view import ConditioningView, ViewSettings, conditioning_view
 from stages.datasets.meshing import voxel_centers
@@ -94,7 +94,7 @@ def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
         else:
             frame = refit(upstream["render_observations"][k].frame, extent, upstream["decode"][k].logits,
                           float(cfg.decode.threshold), frame_settings(cfg))
-        views = [conditioning_view(view.rgb, view.mask, capture_points(view)[0], view.K,
+        views = [conditioning_view(view.rgb, view.mask, captures.view_points[i], view.K,
                                    frame.seen_from(captures.to_reference(i)), view_settings(cfg))
                  for i, view in enumerate(captures.views)]
         write_entry(out, views, frame, captures_info(captures))
@@ -116,7 +116,7 @@ def refit(frame: ObjectFrame, points: np.ndarray, logits: np.ndarray, threshold:
 def captures_info(captures: CaptureSet) -> dict:
     """What the report says about the input: the reference view's facts, every view's name and
     pose, and with several views each view's facts."""
-    per_view = [capture_info(view, len(capture_points(view)[0])) for view in captures.views]
+    per_view = [capture_info(view, len(points)) for view, points in zip(captures.views, captures.view_points)]
     info = {**per_view[0], "capture": captures.name, **captures.info()}
     return {**info, "view_inputs": per_view} if captures.multiview else info
 

@@ -126,10 +126,9 @@ def metrics_report(captures: CaptureSet, comparisons: list[DepthComparison]) -> 
 
 
 def compare_views(canonical: trimesh.Trimesh | None, frame: ObjectFrame, captures: CaptureSet,
-                  settings: ReportSettings) -> list[DepthComparison]:
+                  diagonal: float, settings: ReportSettings) -> list[DepthComparison]:
     """The canonical mesh placed by ``frame`` (reference camera frame) compared with every view
-    in its own camera frame, the tolerance from the box of every view's measured points."""
-    diagonal = box_diagonal(captures.measured_points())
+    in its own camera frame; ``diagonal`` (of every view's measured points) sets the tolerance."""
     comparisons = []
     for index, view in enumerate(captures.views):
         seen = frame.seen_from(captures.to_reference(index))
@@ -143,7 +142,8 @@ def placed(canonical: trimesh.Trimesh | None, frame: ObjectFrame, captures: Capt
     """The final frame, its depth-fit factor and the views' comparisons under it: the frame
     scaled onto the measured depth, about the camera for one view (the silhouette stays), about
     the object's centre for several (`fitted_centre_scale`)."""
-    comparisons = compare_views(canonical, frame, captures, report_settings(cfg))
+    diagonal, settings = box_diagonal(captures.measured_points()), report_settings(cfg)
+    comparisons = compare_views(canonical, frame, captures, diagonal, settings)
     limit = float(cfg.captures.depth_fit)
     if canonical is None:
         return frame, 1.0, comparisons
@@ -155,7 +155,7 @@ def placed(canonical: trimesh.Trimesh | None, frame: ObjectFrame, captures: Capt
     else:
         factor = fitted_depth_scale(comparisons[0], captures.reference.depth, limit)
         frame = frame.scaled_about_camera(factor)
-    return frame, factor, compare_views(canonical, frame, captures, report_settings(cfg))
+    return frame, factor, compare_views(canonical, frame, captures, diagonal, settings)
 
 
 def load(entry: Path) -> CaptureResult:

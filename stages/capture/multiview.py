@@ -19,6 +19,7 @@ for one view without a pose that is its camera frame. Gravity `up` may be given 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -72,9 +73,14 @@ class CaptureSet:
         T = self.to_reference(index)
         return points @ T[:3, :3].T + T[:3, 3]
 
+    @cached_property
+    def view_points(self) -> tuple[np.ndarray, ...]:
+        """Each view's measured object points (N_i, 3) in its own camera frame."""
+        return tuple(capture_points(view)[0] for view in self.views)
+
     def measured_points(self) -> np.ndarray:
         """Every view's measured object points (N, 3) in the reference camera frame."""
-        return np.concatenate([self.in_reference(i, capture_points(v)[0]) for i, v in enumerate(self.views)])
+        return np.concatenate([self.in_reference(i, points) for i, points in enumerate(self.view_points)])
 
     def up(self) -> np.ndarray | None:
         """Gravity up in reference camera axes: the mean of the views' (rotated), None when none gives one."""

@@ -26,6 +26,7 @@ from stages.capture.frame import ObjectFrame
 from stages.capture.simulate import ray_cast_depth
 from stages.metrics.alignment import sample_surface
 from stages.metrics.chamfer import chamfer_metrics
+from stages.rendering.cameras import Camera, backproject
 
 RESIDUAL_COLORMAP = "coolwarm"
 MISSED_COLOUR = (0, 0, 0)
@@ -113,11 +114,6 @@ def fitted_depth_scale(comparison: DepthComparison, depth: np.ndarray, limit: fl
     return float(np.clip(ratio, 1 / (1 + limit), 1 + limit))
 
 
-def pixel_rays(K: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """(N, 3) camera-frame rays of pixel centres, z = 1."""
-    return np.stack([(cols + 0.5 - K[0, 2]) / K[0, 0], (rows + 0.5 - K[1, 2]) / K[1, 1], np.ones(len(rows))], axis=1)
-
-
 def fitted_centre_scale(comparisons: list[DepthComparison], depths: list[np.ndarray], Ks: list[np.ndarray],
                         centres: list[np.ndarray], limit: float, min_pixels: int = 10) -> float:
     """The scale about the object's centre that best puts the reconstruction on the measured
@@ -127,10 +123,10 @@ def fitted_centre_scale(comparisons: list[DepthComparison], depths: list[np.ndar
     ``centres`` are the object's centre in each view's camera frame."""
     ratios = []
     for comparison, depth, K, centre in zip(comparisons, depths, Ks, centres):
-        rows, cols = np.nonzero(np.isfinite(comparison.residual))
-        rays = pixel_rays(K, rows, cols)
-        measured = depth[rows, cols][:, None] * rays
-        rendered = (depth[rows, cols] + comparison.residual[rows, cols])[:, None] * rays
+        covered = np.isfinite(comparison.residual)
+        camera = Camera(K, np.eye(4), depth.shape[1], depth.shape[0])
+        measured, _ = backproject(np.where(covered, depth, 0.0), camera)
+        rendered, _ = backproject(np.where(covered, depth + np.nan_to_num(comparison.residual), 0.0), camera)
         reconstructed = np.maximum(np.linalg.norm(rendered - centre, axis=1), 1e-12)
         ratios.append(np.linalg.norm(measured - centre, axis=1) / reconstructed)
     ratios = np.concatenate(ratios)

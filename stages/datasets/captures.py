@@ -20,13 +20,12 @@ from stages.capture.io import CaptureError, MissingCaptureFile
 from stages.capture.multiview import VIEW_FILES, VIEWS_DIR, has_views, read_capture_set
 from stages.datasets.loaders import Dataset, ObjectSpec
 
-CAPTURE_FILES = VIEW_FILES
 CAPTURE_GRAPH = "capture"
 
 
 def is_capture_folder(folder: Path) -> bool:
     """Whether a folder holds any capture file or a `views/` folder."""
-    return has_views(folder) or any((folder / name).is_file() for name in CAPTURE_FILES)
+    return has_views(folder) or any((folder / name).is_file() for name in VIEW_FILES)
 
 
 def capture_folders(root: str | Path) -> list[Path]:
@@ -39,7 +38,7 @@ def capture_folders(root: str | Path) -> list[Path]:
     folders = sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".") and is_capture_folder(p))
     if not folders:
         raise CaptureError(root, "neither a capture folder nor a folder of capture folders "
-                                 f"(no {', '.join(CAPTURE_FILES)} or {VIEWS_DIR}/ in it or in a sub-folder)")
+                                 f"(no {', '.join(VIEW_FILES)} or {VIEWS_DIR}/ in it or in a sub-folder)")
     return folders
 
 
@@ -48,7 +47,7 @@ def capture_fingerprint(folder: Path) -> str:
     digest = hashlib.sha256()
     views = sorted(p for p in (folder / VIEWS_DIR).iterdir() if p.is_dir()) if has_views(folder) else []
     for view in [folder, *views]:
-        for name in CAPTURE_FILES:
+        for name in VIEW_FILES:
             if (view / name).is_file():
                 digest.update(str((view / name).relative_to(folder)).encode())
                 digest.update((view / name).read_bytes())

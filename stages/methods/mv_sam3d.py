@@ -35,7 +35,7 @@ class MVSAM3D(Method):
 
     def velocity(self, backbone: Backbone, objects: list[ObjectInputs], cfg: DictConfig) -> MultiViewFusion:
         """The fused velocity of every view of these objects."""
-        conds = conditions(backbone, objects, len(objects[0].cameras), self.pointmap)
+        conds = conditions(backbone, objects, max(len(o.cameras) for o in objects), self.pointmap)
         return MultiViewFusion(backbone, conds, cfg.sampler.cfg_strength, tuple(cfg.sampler.cfg_interval), self.alpha,
                                self.min_weight, cfg.backbone.attention_layer)
 
