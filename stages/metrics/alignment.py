@@ -9,7 +9,6 @@ from __future__ import annotations
 import itertools
 
 import numpy as np
-import open3d as o3d
 import trimesh
 from scipy.spatial import cKDTree
 
@@ -66,7 +65,11 @@ def cube_rotations() -> np.ndarray:
     return np.stack(rotations)
 
 
-def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
+def _cloud(points: np.ndarray):
+    """An open3d point cloud; open3d is imported here, at first use, because importing it costs
+    0.6-1.2 s that a run whose scores are all cached should not pay."""
+    import open3d as o3d
+
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
 
 
@@ -87,8 +90,9 @@ def _bbox_center(points: np.ndarray) -> np.ndarray:
     return (points.min(axis=0) + points.max(axis=0)) / 2
 
 
-def _icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, init: np.ndarray,
-         max_correspondence: float, iterations: int):
+def _icp(source, target, init: np.ndarray, max_correspondence: float, iterations: int):
+    import open3d as o3d
+
     return o3d.pipelines.registration.registration_icp(
         source, target, max_correspondence, init,
         o3d.pipelines.registration.TransformationEstimationPointToPoint(with_scaling=False),

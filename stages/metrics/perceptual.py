@@ -14,7 +14,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 
 PSNR_CAP_DB = 100.0
 """PSNR of identical images (infinite) is reported as this finite value."""
@@ -88,6 +87,8 @@ def _as_batch(images: np.ndarray | list[np.ndarray]) -> np.ndarray:
 
 def psnr(pred: np.ndarray, gt: np.ndarray) -> float:
     """PSNR in dB of two uint8 images, capped at PSNR_CAP_DB (identical images)."""
+    from skimage.metrics import peak_signal_noise_ratio
+
     if np.array_equal(pred, gt):
         return PSNR_CAP_DB
     return min(float(peak_signal_noise_ratio(gt, pred, data_range=255)), PSNR_CAP_DB)
@@ -149,6 +150,8 @@ class PerceptualMetric:
             metrics["lpips"] = self._distance(self._lpips, pred_t, gt_t)
         if self._stlpips is not None:
             metrics[f"stlpips_{self.fallback_net}"] = self._distance(self._stlpips, pred_t, gt_t)
+        from skimage.metrics import structural_similarity  # with scipy.stats, 0.6 s a cached run should not pay
+
         metrics["psnr"] = float(np.mean([psnr(p, g) for p, g in zip(pred, gt)]))
         metrics["ssim"] = float(np.mean([structural_similarity(g, p, channel_axis=-1, data_range=255)
                                          for p, g in zip(pred, gt)]))

@@ -6,6 +6,7 @@ prediction as given and the ground truth, both in the canonical frame, on white.
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -45,6 +46,12 @@ def _figure(pred_mesh: trimesh.Trimesh | None, gt_mesh: trimesh.Trimesh, result:
     return error_figure(pred_aligned, gt_normalised, result, frame_cameras, vmax)
 
 
+def _timed_render(mesh: trimesh.Trimesh | None, cameras: list[Camera]) -> tuple[np.ndarray, float]:
+    """:func:`render_views` and its wall seconds (it runs beside the geometry, in a thread)."""
+    tick = time.perf_counter()
+    return render_views(mesh, cameras), time.perf_counter() - tick
+
+
 def score_object(pred_mesh: trimesh.Trimesh | None, gt_mesh: trimesh.Trimesh, novel_cameras: list[Camera], *,
                  num_points: int = 30000, seed: int = 0, icp: dict | None = None, chamfer: dict | None = None,
                  perceptual: PerceptualMetric | None = None, figure_cameras: list[Camera] | None = None,
@@ -59,17 +66,26 @@ def score_object(pred_mesh: trimesh.Trimesh | None, gt_mesh: trimesh.Trimesh, no
     ``figure_cameras`` (canonical frame; None: no figure) give the error figure, whose
     heatmaps saturate at ``heatmap_vmax`` ([-1, 1] frame units). ``gt_views``: the GT
     already rendered by :func:`render_views` for ``novel_cameras``, to render it once when
-    scoring several methods on one object. Metrics add time_render_s,
-    time_perceptual_s, time_figure_s and time_total_s to the geometry timings.
+    scoring several methods on one object. The novel views render in the rendering worker
+    while the geometry is computed here (a thread waits on the worker), so most of their time
+    is hidden. Metrics add time_render_s (the renders' own wall time), time_render_wait_s (what
+    was left to wait for after the geometry), time_perceptual_s, time_figure_s and
+    time_total_s to the geometry timings.
     """
     start = time.perf_counter()
-    geometry = evaluate_geometry(pred_mesh, gt_mesh, num_points=num_points, seed=seed, icp=icp, chamfer=chamfer,
-                                 rotation_invariant=rotation_invariant)
-    metrics = dict(geometry.metrics)
-    tick = time.perf_counter()
-    pred_views = render_views(None if is_empty(pred_mesh) else pred_mesh, novel_cameras)
-    gt_views = render_views(gt_mesh, novel_cameras) if gt_views is None else gt_views
-    metrics["time_render_s"] = time.perf_counter() - tick
+    with ThreadPoolExecutor(1) as renderer:
+        pred_render = renderer.submit(_timed_render, None if is_empty(pred_mesh) else pred_mesh, novel_cameras)
+        gt_render = renderer.submit(_timed_render, gt_mesh, novel_cameras) if gt_views is None else None
+        geometry = evaluate_geometry(pred_mesh, gt_mesh, num_points=num_points, seed=seed, icp=icp, chamfer=chamfer,
+                                     rotation_invariant=rotation_invariant)
+        metrics = dict(geometry.metrics)
+        tick = time.perf_counter()
+        pred_views, render_s = pred_render.result()
+        if gt_render is not None:
+            gt_views, gt_render_s = gt_render.result()
+            render_s += gt_render_s
+    metrics["time_render_s"] = render_s
+    metrics["time_render_wait_s"] = time.perf_counter() - tick
     images = {"novel_views": np.concatenate([np.concatenate(list(v), axis=1) for v in (pred_views, gt_views)])}
     tick = time.perf_counter()
     if perceptual is not None:

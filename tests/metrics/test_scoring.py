@@ -92,7 +92,7 @@ def test_score_against_itself_and_against_another_shape(box, novel, sources):
     assert same.metrics["cd"] < 10 and other.metrics["cd"] > 5 * same.metrics["cd"]
     assert same.metrics["stlpips_alex"] < 1e-3 < other.metrics["stlpips_alex"]
     assert same.metrics["psnr"] > other.metrics["psnr"] and same.metrics["empty"] == 0.0
-    for key in ("time_icp_s", "time_chamfer_s", "time_render_s", "time_perceptual_s", "time_total_s"):
+    for key in ("time_icp_s", "time_chamfer_s", "time_render_s", "time_render_wait_s", "time_perceptual_s", "time_total_s"):
         assert same.metrics[key] >= 0
     assert all(isinstance(v, float) for v in same.metrics.values())
     assert same.images["novel_views"].shape == (2 * SIZE, 3 * SIZE, 3)
