@@ -3,12 +3,13 @@
 Prints a table and writes outputs/bench/bench.{json,md}. Keys: step.<batch>.{unguided_s,
 guided_s, floor_s, ratio, overhead_vs_floor, guided_gflop, guided_gflop_per_s, guided_op_shares}
 (floor = one forward + backward of the velocity network and the decoder alone), energy_share,
-batching_gain and batching_bound, rays.{build_s, per_s}, score.per_object_s with a
-breakdown, methods.<name>.per_object_s, peak_rss_mb, the machine it ran on, and bfloat16.{unguided_s,
-guided_s, speedup_unguided, speedup_guided} at the largest batch (the same step under bfloat16
-autocast, only where the device computes bfloat16 natively; null otherwise), and with
-``bench.table2.enabled=true`` table2.{cold_s, cached_s}: the Table 2 sweep from an empty cache
-and then fully cached, as a user runs it (null otherwise).
+batching_gain and batching_bound, rays.{build_s, per_s}, score.per_object_s with a breakdown,
+score.{perceptual_gflop, perceptual_floor_s} (the perceptual networks' GFLOP per object and the
+seconds they need at least at the matmul rate), methods.<name>.per_object_s, peak_rss_mb, the
+machine it ran on, and bfloat16.{unguided_s, guided_s, speedup_unguided, speedup_guided} at the
+largest batch (the same step under bfloat16 autocast, only where the device computes bfloat16
+natively; null otherwise), and with ``bench.table2.enabled=true`` table2.{cold_s, cached_s}: the
+Table 2 sweep from an empty cache and then fully cached, as a user runs it (null otherwise).
 """
 from __future__ import annotations
 
@@ -42,6 +43,7 @@ from stages.methods.base import view_batch
 from stages.methods.guided import GuidanceTrace, guided_velocity, ray_energy
 from stages.methods.multiview import single_view
 from stages.methods.ours import guidance_settings, likelihood_of, likelihood_rays, observe
+from stages.metrics.heatmaps import render_views
 from stages.metrics.scoring import score_object
 
 
@@ -173,9 +175,11 @@ def ray_build(experiment: Experiment, inputs) -> dict:
     return {"build_s": seconds, "per_s": 1.0 / seconds, "rays": int(rays.points.shape[0])}
 
 
-def score_cost(experiment: Experiment, inputs) -> dict:
+def score_cost(experiment: Experiment, inputs, peak_gflop_per_s: float) -> dict:
     """Scoring time per object (prior samples of the first objects), with its breakdown; the GT's
-    novel views come from the novel-views stage, as in the pipeline."""
+    novel views come from the novel-views stage, as in the pipeline. Also the perceptual
+    networks' GFLOP for one object's view pairs and the seconds they take at least at the
+    machine's matmul rate: the floor under the perceptual part of scoring."""
     cfg, bb = experiment.cfg, experiment.context.backbone
     prior = instantiate(method_config(cfg.summary.baseline))
     latents, _ = prior.sample(bb, inputs, OmegaConf.merge(cfg, {"sampler": {"steps": 10}}), False)
@@ -195,8 +199,11 @@ def score_cost(experiment: Experiment, inputs) -> dict:
         for k, v in res.metrics.items():
             if k.startswith("time_"):
                 parts.setdefault(k[5:], []).append(v)
+    pred_views = render_views(logits_to_mesh(logits[0]), ex.artifact(NOVEL, 0).cameras)
+    perceptual_gflop = _gflop(lambda: perceptual.compare(pred_views, ex.artifact(NOVEL, 0).gt_views))
     return {"per_object_s": statistics.mean(totals), "breakdown": {k: statistics.mean(v) for k, v in parts.items()},
-            "perceptual": perceptual.describe()}
+            "perceptual": perceptual.describe(), "perceptual_gflop": perceptual_gflop,
+            "perceptual_floor_s": perceptual_gflop / peak_gflop_per_s}
 
 
 def method_costs(experiment: Experiment, inputs, steps: int, names: list[str]) -> dict:
@@ -274,6 +281,8 @@ def to_markdown(result: dict) -> str:
               f"ray build (5 views 256x256, {result['rays']['rays']} rays): {result['rays']['build_s']:.3f} s",
               f"score per object: {result['score']['per_object_s']:.2f} s "
               f"({', '.join(f'{k} {v:.2f}' for k, v in result['score']['breakdown'].items())})",
+              f"perceptual networks per object: {result['score']['perceptual_gflop']:.0f} GFLOP, at least "
+              f"{result['score']['perceptual_floor_s']:.2f} s at the matmul rate below",
               f"per-object batch-30 vs batch-1 step time: {result['batching_gain']:.3f} (best possible at the "
               f"{bound['matmul_peak_gflop_per_s']:.0f} GFLOP/s of a 2048^2 fp32 matmul: {bound['best_possible_gain']:.3f})",
               _bfloat16_line(result), _table2_line(result),
@@ -311,10 +320,11 @@ def main(cfg: DictConfig) -> None:
     result["energy_share"] = big["energy_s"] / big["guided_s"]
     one = result["step"][str(min(cfg.bench.batches))]
     result["batching_gain"] = (big["guided_s"] / max(cfg.bench.batches)) / one["guided_s"]
-    result["batching_bound"] = batching_bound(result["step"], matmul_peak_gflop_per_s())
+    peak = matmul_peak_gflop_per_s()
+    result["batching_bound"] = batching_bound(result["step"], peak)
     result["bfloat16"] = bfloat16_costs(cfg, inputs, max(cfg.bench.batches), cfg.bench.repeats, big)
     result["rays"] = result_rays
-    result["score"] = score_cost(experiment, inputs)
+    result["score"] = score_cost(experiment, inputs, peak)
     result["methods"] = method_costs(experiment, inputs, cfg.bench.method_steps, list(cfg.bench.methods))
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     result["table2"] = table2_times(cfg)
