@@ -65,7 +65,7 @@ def _render_request(renderers: dict, mesh: trimesh.Trimesh, cameras: list[Camera
                     background: tuple[float, float, float], depth_only: bool) -> list[tuple]:
     """One (rgb, depth) per camera, in order. Per image size one scene holds the mesh, uploaded
     to GL once; between frames only the camera and its light change (8 views of an 80k-face
-    mesh: 1.6 -> 0.7 s against a new scene per frame, the same frames bit for bit)."""
+    mesh: 1.21 -> 1.07 s against a new scene per frame, the same frames bit for bit)."""
     import pyrender
 
     frames: list[tuple | None] = [None] * len(cameras)
