@@ -43,7 +43,6 @@ from stages.methods.base import view_batch
 from stages.methods.guided import GuidanceTrace, guided_velocity, ray_energy
 from stages.methods.multiview import single_view
 from stages.methods.ours import guidance_settings, likelihood_of, likelihood_rays, observe
-from stages.metrics.heatmaps import render_views
 from stages.metrics.scoring import score_object
 
 
@@ -199,8 +198,8 @@ def score_cost(experiment: Experiment, inputs, peak_gflop_per_s: float) -> dict:
         for k, v in res.metrics.items():
             if k.startswith("time_"):
                 parts.setdefault(k[5:], []).append(v)
-    pred_views = render_views(logits_to_mesh(logits[0]), ex.artifact(NOVEL, 0).cameras)
-    perceptual_gflop = _gflop(lambda: perceptual.compare(pred_views, ex.artifact(NOVEL, 0).gt_views))
+    gt_views = ex.artifact(NOVEL, 0).gt_views  # the networks' work does not depend on what the images show
+    perceptual_gflop = _gflop(lambda: perceptual.compare(gt_views, gt_views))
     return {"per_object_s": statistics.mean(totals), "breakdown": {k: statistics.mean(v) for k, v in parts.items()},
             "perceptual": perceptual.describe(), "perceptual_gflop": perceptual_gflop,
             "perceptual_floor_s": perceptual_gflop / peak_gflop_per_s}

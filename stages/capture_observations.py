@@ -94,9 +94,8 @@ def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
         else:
             frame = refit(upstream["render_observations"][k].frame, extent, upstream["decode"][k].logits,
                           float(cfg.decode.threshold), frame_settings(cfg))
-        views = [conditioning_view(view.rgb, view.mask, captures.view_points[i], view.K,
-                                   frame.seen_from(captures.to_reference(i)), view_settings(cfg))
-                 for i, view in enumerate(captures.views)]
+        views = [conditioning_view(view.rgb, view.mask, points, view.K, seen, view_settings(cfg))
+                 for view, points, seen in zip(captures.views, captures.view_points, captures.view_frames(frame))]
         write_entry(out, views, frame, captures_info(captures))
 
 

@@ -130,8 +130,7 @@ def compare_views(canonical: trimesh.Trimesh | None, frame: ObjectFrame, capture
     """The canonical mesh placed by ``frame`` (reference camera frame) compared with every view
     in its own camera frame; ``diagonal`` (of every view's measured points) sets the tolerance."""
     comparisons = []
-    for index, view in enumerate(captures.views):
-        seen = frame.seen_from(captures.to_reference(index))
+    for view, seen in zip(captures.views, captures.view_frames(frame)):
         mesh = None if canonical is None else camera_frame_mesh(canonical, seen)
         comparisons.append(compare_depth(mesh, view.depth, view.mask, view.K, diagonal, settings))
     return comparisons
@@ -148,7 +147,7 @@ def placed(canonical: trimesh.Trimesh | None, frame: ObjectFrame, captures: Capt
     if canonical is None:
         return frame, 1.0, comparisons
     if captures.multiview:
-        centres = [frame.seen_from(captures.to_reference(i)).translation for i in range(len(captures.views))]
+        centres = [seen.translation for seen in captures.view_frames(frame)]
         factor = fitted_centre_scale(comparisons, [v.depth for v in captures.views], [v.K for v in captures.views],
                                      centres, limit)
         frame = frame.scaled_about_centre(factor)

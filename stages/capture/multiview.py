@@ -24,8 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
+from stages.capture.frame import ObjectFrame
 from stages.capture.io import (CAMERA_FILE, DEPTH_NPY, DEPTH_PNG, MASK_FILE, RGB_FILE, Capture, CaptureError,
                                MissingCaptureFile, ObjectRule, capture_points, read_capture)
+from stages.metrics.alignment import transform_points
+from stages.rendering.cameras import angle_between_deg
 
 VIEWS_DIR = "views"
 VIEW_FILES = (RGB_FILE, DEPTH_NPY, DEPTH_PNG, MASK_FILE, CAMERA_FILE)
@@ -70,8 +73,11 @@ class CaptureSet:
 
     def in_reference(self, index: int, points: np.ndarray) -> np.ndarray:
         """View ``index``'s camera-frame points (N, 3) in the reference camera frame."""
-        T = self.to_reference(index)
-        return points @ T[:3, :3].T + T[:3, 3]
+        return transform_points(points, self.to_reference(index))
+
+    def view_frames(self, frame: ObjectFrame) -> list[ObjectFrame]:
+        """``frame`` (in the reference camera frame) as each view's camera sees it, in view order."""
+        return [frame.seen_from(self.to_reference(i)) for i in range(len(self.views))]
 
     @cached_property
     def view_points(self) -> tuple[np.ndarray, ...]:
@@ -82,9 +88,13 @@ class CaptureSet:
         """Every view's measured object points (N, 3) in the reference camera frame."""
         return np.concatenate([self.in_reference(i, points) for i, points in enumerate(self.view_points)])
 
+    def given_ups(self) -> list[tuple[int, np.ndarray]]:
+        """(view index, its gravity up rotated into reference camera axes) of every view giving one."""
+        return [(i, self.to_reference(i)[:3, :3] @ v.up) for i, v in enumerate(self.views) if v.up is not None]
+
     def up(self) -> np.ndarray | None:
         """Gravity up in reference camera axes: the mean of the views' (rotated), None when none gives one."""
-        given = [self.to_reference(i)[:3, :3] @ v.up for i, v in enumerate(self.views) if v.up is not None]
+        given = [up for _, up in self.given_ups()]
         if not given:
             return None
         mean = np.mean(given, axis=0)
@@ -140,10 +150,9 @@ def _view_folders(views: Path) -> list[Path]:
 def _check_up_agreement(captures: CaptureSet, view_folders: list[Path]) -> None:
     """Views that give gravity up agree with the first that gives it within UP_AGREEMENT_DEG,
     once in the reference frame (the error names the later view)."""
-    given = [(view, captures.to_reference(i)[:3, :3] @ capture.up)
-             for i, (view, capture) in enumerate(zip(view_folders, captures.views)) if capture.up is not None]
+    given = [(view_folders[i], up) for i, up in captures.given_ups()]
     for view, up in given[1:]:
-        angle = float(np.degrees(np.arccos(np.clip(up @ given[0][1], -1.0, 1.0))))
+        angle = angle_between_deg(up, given[0][1])
         if angle > UP_AGREEMENT_DEG:
             raise CaptureError(view / CAMERA_FILE, f'"up" disagrees with {given[0][0].name}\'s by {angle:.1f} degrees '
                                                    f"(at most {UP_AGREEMENT_DEG}) once rotated by cam_to_world: check "

@@ -230,6 +230,7 @@ def stacked(images: list[np.ndarray], titles: list[str]) -> np.ndarray:
             for image, title in zip(images, titles)]
     return np.concatenate(rows, axis=0)
 
+
 def chamfer_to_truth(mesh: trimesh.Trimesh | None, truth: trimesh.Trimesh, num_points: int,
                      seed: int = 0) -> float | None:
     """Chamfer distance (m) of a camera-frame reconstruction to the ground truth where it stands
