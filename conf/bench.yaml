@@ -4,7 +4,7 @@ defaults:
   - _self_
 bench:
   batches: [1, 8, 30]
-  repeats: 7            # timed repetitions of each step measurement (median reported; this 2-core machine varies by ~10 % between runs)
+  repeats: 7            # rounds in which each step measurement is timed once, in turns (median reported; this 2-core host drifts between minutes)
   objects: 8            # evaluation objects used for the method and scoring timings
   method_steps: 50      # sampling steps for the per-method timings
   methods: [prior, spacecontrol, mv, tto, ours, ours_mv]

@@ -2,7 +2,10 @@
 
 Prints a table and writes outputs/bench/bench.{json,md}. Keys: step.<batch>.{unguided_s,
 guided_s, floor_s, ratio, overhead_vs_floor, guided_gflop, guided_gflop_per_s, guided_op_shares}
-(floor = one forward + backward of the velocity network and the decoder alone), energy_share,
+(floor = one forward + backward of the velocity network and the decoder alone), energy_s and
+energy_one_pass_s (the energy alone on fixed logits: in chunks of ``backbone.energy_chunk``
+objects as the guided step computes it, and in one pass over the batch), energy_share (the
+chunked energy over the guided step at the largest batch) and energy_share_one_pass, energy_chunk,
 batching_gain and batching_bound, rays.{build_s, per_s}, score.per_object_s with a breakdown,
 score.{perceptual_gflop, perceptual_floor_s} (the perceptual networks' GFLOP per object and the
 seconds they need at least at the matmul rate), methods.<name>.per_object_s, peak_rss_mb, the
@@ -10,6 +13,8 @@ machine it ran on, and bfloat16.{unguided_s, guided_s, speedup_unguided, speedup
 largest batch (the same step under bfloat16 autocast, only where the device computes bfloat16
 natively; null otherwise), and with ``bench.table2.enabled=true`` table2.{cold_s, cached_s}: the
 Table 2 sweep from an empty cache and then fully cached, as a user runs it (null otherwise).
+At each batch the five step measurements are timed in turns, so that their ratios survive a
+host whose speed drifts between minutes.
 """
 from __future__ import annotations
 
@@ -22,6 +27,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Callable
 
 import hydra
 import torch
@@ -37,7 +43,7 @@ from stages.align_score import perceptual_metric
 from stages.backbones.base import Backbone, bf16_supported
 from stages.datasets.meshing import load_mesh
 from stages.decode import logits_to_mesh
-from stages.guidance.ray_likelihood import ray_nll_terms
+from stages.guidance.ray_likelihood import observation_rows, ray_nll_terms
 from stages.inputs import object_inputs
 from stages.methods.base import view_batch
 from stages.methods.guided import GuidanceTrace, guided_velocity, ray_energy
@@ -64,8 +70,26 @@ def _median_time(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
+def interleaved_medians(calls: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
+    """Median wall seconds of each call, timed in turns (one of each per round, after one
+    untimed round), so that a host whose speed drifts between minutes drifts under all of them
+    alike and their ratios compare the calls rather than the moments they ran at."""
+    for fn in calls.values():
+        fn()
+    times: dict[str, list[float]] = {name: [] for name in calls}
+    for _ in range(repeats):
+        for name, fn in calls.items():
+            _sync()
+            start = time.perf_counter()
+            fn()
+            _sync()
+            times[name].append(time.perf_counter() - start)
+    return {name: statistics.median(values) for name, values in times.items()}
+
+
 def step_costs(cfg: DictConfig, bb: Backbone, inputs, batch: int, repeats: int) -> dict:
-    """Unguided, guided and floor cost of one sampling step at ``batch`` objects."""
+    """Unguided, guided and floor cost of one sampling step at ``batch`` objects and the energy
+    alone (chunked and in one pass), timed in turns."""
     objs = [inputs[i % len(inputs)] for i in range(batch)]
     cond = bb.condition(view_batch(objs, 0, False))
     interval = tuple(cfg.sampler.cfg_interval)
@@ -93,20 +117,38 @@ def step_costs(cfg: DictConfig, bb: Backbone, inputs, batch: int, repeats: int) 
         torch.autograd.grad(logits.sum(), xs)
 
     logits = bb.decode_logits(x["shape"]).detach()
+    energy_chunked = energy_alone(cfg, likelihood, obs, logits, cfg.backbone.energy_chunk)
+    energy_one_pass = energy_alone(cfg, likelihood, obs, logits, 0)
 
-    def energy_only():
-        lg = logits.clone().requires_grad_(True)
-        terms = ray_nll_terms(likelihood.grid_logits(lg), obs, cfg.guidance.reduction)
-        torch.autograd.grad((terms["occupancy"] + cfg.guidance.lambda_f * terms["free"]).sum(), lg)
-
-    out = {"unguided_s": _median_time(unguided_step, repeats), "guided_s": _median_time(guided_step, repeats),
-           "floor_s": _median_time(floor, repeats), "energy_s": _median_time(energy_only, repeats)}
+    out = interleaved_medians({"unguided_s": unguided_step, "guided_s": guided_step, "floor_s": floor,
+                               "energy_s": energy_chunked, "energy_one_pass_s": energy_one_pass}, repeats)
     out["ratio"] = out["guided_s"] / out["unguided_s"]
     out["overhead_vs_floor"] = out["guided_s"] / out["floor_s"]
     out["guided_gflop"] = _gflop(guided_step)
     out["guided_op_shares"] = op_shares(guided_step)
     out["guided_gflop_per_s"] = out["guided_gflop"] / out["guided_s"]
     return out
+
+
+def energy_alone(cfg: DictConfig, likelihood, obs, logits: torch.Tensor, chunk: int) -> Callable[[], torch.Tensor]:
+    """A call computing the energy's gradient (forward and backward) on fixed decoded ``logits``,
+    without the decoder: in chunks of ``chunk`` objects as the guided step computes it
+    (``backbone.energy_chunk``: each chunk's grids stay in the CPU's caches), or in one pass over
+    the batch (0). Timed by the bench; both give the same gradient to float rounding."""
+    batch = logits.shape[0]
+    step = chunk if chunk > 0 else batch
+    bounds = [(start, min(start + step, batch)) for start in range(0, batch, step)]
+    rows = {bound: observation_rows(obs, *bound) for bound in bounds}
+
+    def run() -> torch.Tensor:
+        grads = []
+        for bound in bounds:
+            lg = logits[bound[0]:bound[1]].clone().requires_grad_(True)
+            terms = ray_nll_terms(likelihood.grid_logits(lg), rows[bound], cfg.guidance.reduction)
+            grads += torch.autograd.grad((terms["occupancy"] + cfg.guidance.lambda_f * terms["free"]).sum(), lg)
+        return torch.cat(grads)
+
+    return run
 
 
 def _gflop(fn) -> float:
@@ -276,7 +318,10 @@ def to_markdown(result: dict) -> str:
                      f"{s['overhead_vs_floor']:.2f} | {s['guided_gflop_per_s']:.0f} |")
     bound = result["batching_bound"]
     kinds = sorted({k for st in result["step"].values() for k in st["guided_op_shares"]})
-    lines += ["", f"energy share of a guided step: {result['energy_share']:.3f}",
+    chunk = result["energy_chunk"]
+    lines += ["", f"energy share of a guided step: {result['energy_share']:.3f} (the energy alone "
+              f"{'in chunks of ' + str(chunk) + ' objects, as the step computes it' if chunk else 'in one pass'}; "
+              f"in one pass over the batch: {result['energy_share_one_pass']:.3f})",
               f"ray build (5 views 256x256, {result['rays']['rays']} rays): {result['rays']['build_s']:.3f} s",
               f"score per object: {result['score']['per_object_s']:.2f} s "
               f"({', '.join(f'{k} {v:.2f}' for k, v in result['score']['breakdown'].items())})",
@@ -317,6 +362,8 @@ def main(cfg: DictConfig) -> None:
         result["step"][str(b)] = step_costs(cfg, bb, inputs, b, cfg.bench.repeats)
     big = result["step"][str(max(cfg.bench.batches))]
     result["energy_share"] = big["energy_s"] / big["guided_s"]
+    result["energy_share_one_pass"] = big["energy_one_pass_s"] / big["guided_s"]
+    result["energy_chunk"] = cfg.backbone.energy_chunk
     one = result["step"][str(min(cfg.bench.batches))]
     result["batching_gain"] = (big["guided_s"] / max(cfg.bench.batches)) / one["guided_s"]
     peak = matmul_peak_gflop_per_s()

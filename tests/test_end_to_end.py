@@ -161,6 +161,10 @@ def test_bench_writes_every_measured_key(tmp_path):
         assert sum(step["guided_op_shares"].values()) == pytest.approx(1.0) and step["guided_op_shares"]["matmul_conv"] > 0
     assert bench["step"]["2"]["guided_gflop"] == pytest.approx(2 * bench["step"]["1"]["guided_gflop"], rel=0.05)
     assert 0 < bench["energy_share"] < 1 and bench["rays"]["build_s"] > 0 and bench["score"]["per_object_s"] > 0
+    largest = bench["step"]["2"]
+    assert bench["energy_share"] == pytest.approx(largest["energy_s"] / largest["guided_s"])
+    assert bench["energy_share_one_pass"] == pytest.approx(largest["energy_one_pass_s"] / largest["guided_s"])
+    assert f"in chunks of {bench['energy_chunk']} objects" in (tmp_path / "bench" / "bench.md").read_text()
     assert bench["score"]["perceptual_floor_s"] == pytest.approx(
         bench["score"]["perceptual_gflop"] / bench["batching_bound"]["matmul_peak_gflop_per_s"])
     assert bench["score"]["perceptual_gflop"] > 0 and "GFLOP, at least" in (tmp_path / "bench" / "bench.md").read_text()
