@@ -13,8 +13,8 @@ machine it ran on, and bfloat16.{unguided_s, guided_s, speedup_unguided, speedup
 largest batch (the same step under bfloat16 autocast, only where the device computes bfloat16
 natively; null otherwise), and with ``bench.table2.enabled=true`` table2.{cold_s, cached_s}: the
 Table 2 sweep from an empty cache and then fully cached, as a user runs it (null otherwise).
-At each batch the five step measurements are timed in turns, so that their ratios survive a
-host whose speed drifts between minutes.
+The step measurements of every batch are timed in turns, so that their ratios (the batching
+gain included) survive a host whose speed drifts between minutes.
 """
 from __future__ import annotations
 
@@ -70,13 +70,13 @@ def _median_time(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
-def interleaved_medians(calls: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
+def interleaved_medians(calls: dict, repeats: int) -> dict:
     """Median wall seconds of each call, timed in turns (one of each per round, after one
     untimed round), so that a host whose speed drifts between minutes drifts under all of them
     alike and their ratios compare the calls rather than the moments they ran at."""
     for fn in calls.values():
         fn()
-    times: dict[str, list[float]] = {name: [] for name in calls}
+    times: dict = {name: [] for name in calls}
     for _ in range(repeats):
         for name, fn in calls.items():
             _sync()
@@ -87,9 +87,9 @@ def interleaved_medians(calls: dict[str, Callable[[], object]], repeats: int) ->
     return {name: statistics.median(values) for name, values in times.items()}
 
 
-def step_costs(cfg: DictConfig, bb: Backbone, inputs, batch: int, repeats: int) -> dict:
-    """Unguided, guided and floor cost of one sampling step at ``batch`` objects and the energy
-    alone (chunked and in one pass), timed in turns."""
+def step_calls(cfg: DictConfig, bb: Backbone, inputs, batch: int) -> dict[str, Callable[[], object]]:
+    """The calls the bench times at ``batch`` objects: one sampling step unguided and guided,
+    the floor, and the energy alone (chunked as the step computes it, and in one pass)."""
     objs = [inputs[i % len(inputs)] for i in range(batch)]
     cond = bb.condition(view_batch(objs, 0, False))
     interval = tuple(cfg.sampler.cfg_interval)
@@ -117,17 +117,28 @@ def step_costs(cfg: DictConfig, bb: Backbone, inputs, batch: int, repeats: int) 
         torch.autograd.grad(logits.sum(), xs)
 
     logits = bb.decode_logits(x["shape"]).detach()
-    energy_chunked = energy_alone(cfg, likelihood, obs, logits, cfg.backbone.energy_chunk)
-    energy_one_pass = energy_alone(cfg, likelihood, obs, logits, 0)
+    return {"unguided_s": unguided_step, "guided_s": guided_step, "floor_s": floor,
+            "energy_s": energy_alone(cfg, likelihood, obs, logits, cfg.backbone.energy_chunk),
+            "energy_one_pass_s": energy_alone(cfg, likelihood, obs, logits, 0)}
 
-    out = interleaved_medians({"unguided_s": unguided_step, "guided_s": guided_step, "floor_s": floor,
-                               "energy_s": energy_chunked, "energy_one_pass_s": energy_one_pass}, repeats)
-    out["ratio"] = out["guided_s"] / out["unguided_s"]
-    out["overhead_vs_floor"] = out["guided_s"] / out["floor_s"]
-    out["guided_gflop"] = _gflop(guided_step)
-    out["guided_op_shares"] = op_shares(guided_step)
-    out["guided_gflop_per_s"] = out["guided_gflop"] / out["guided_s"]
-    return out
+
+def step_costs(cfg: DictConfig, bb: Backbone, inputs, batches: list[int], repeats: int) -> dict[str, dict]:
+    """Per batch: the medians of :func:`step_calls`, every batch's calls timed in turns (so the
+    batching gain, too, compares batches rather than moments), their ratios, the guided step's
+    GFLOP, rate and operator shares."""
+    calls = {batch: step_calls(cfg, bb, inputs, batch) for batch in batches}
+    medians = interleaved_medians({(batch, name): fn for batch, named in calls.items() for name, fn in named.items()},
+                                  repeats)
+    costs = {}
+    for batch, named in calls.items():
+        out = {name: medians[(batch, name)] for name in named}
+        out["ratio"] = out["guided_s"] / out["unguided_s"]
+        out["overhead_vs_floor"] = out["guided_s"] / out["floor_s"]
+        out["guided_gflop"] = _gflop(named["guided_s"])
+        out["guided_op_shares"] = op_shares(named["guided_s"])
+        out["guided_gflop_per_s"] = out["guided_gflop"] / out["guided_s"]
+        costs[str(batch)] = out
+    return costs
 
 
 def energy_alone(cfg: DictConfig, likelihood, obs, logits: torch.Tensor, chunk: int) -> Callable[[], torch.Tensor]:
@@ -266,7 +277,7 @@ def bfloat16_costs(cfg: DictConfig, inputs, batch: int, repeats: int, float32: d
     if OmegaConf.select(cfg, "backbone.dtype") != "float32" or not bf16_supported(cfg.backbone.device):
         return None
     backbone = instantiate(cfg.backbone, dtype="bfloat16").load()
-    step = step_costs(cfg, backbone, inputs, batch, repeats)
+    step = step_costs(cfg, backbone, inputs, [batch], repeats)[str(batch)]
     return {"unguided_s": step["unguided_s"], "guided_s": step["guided_s"],
             "speedup_unguided": float32["unguided_s"] / step["unguided_s"],
             "speedup_guided": float32["guided_s"] / step["guided_s"]}
@@ -357,9 +368,8 @@ def main(cfg: DictConfig) -> None:
     for inp in inputs:
         inp.observations = likelihood.observe(likelihood_rays(inp.rays), bb.grid_resolution)
     result = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
-                         f"{cfg.threads} threads", "step": {}}
-    for b in cfg.bench.batches:
-        result["step"][str(b)] = step_costs(cfg, bb, inputs, b, cfg.bench.repeats)
+                         f"{cfg.threads} threads"}
+    result["step"] = step_costs(cfg, bb, inputs, list(cfg.bench.batches), cfg.bench.repeats)
     big = result["step"][str(max(cfg.bench.batches))]
     result["energy_share"] = big["energy_s"] / big["guided_s"]
     result["energy_share_one_pass"] = big["energy_one_pass_s"] / big["guided_s"]
