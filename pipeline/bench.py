@@ -43,7 +43,6 @@ from stages.align_score import perceptual_metric
 from stages.backbones.base import Backbone, bf16_supported
 from stages.datasets.meshing import load_mesh
 from stages.decode import logits_to_mesh
-from stages.guidance.ray_likelihood import observation_rows, ray_nll_terms
 from stages.inputs import object_inputs
 from stages.methods.base import view_batch
 from stages.methods.guided import GuidanceTrace, guided_velocity, ray_energy
@@ -59,15 +58,8 @@ def _sync() -> None:
 
 
 def _median_time(fn, repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        _sync()
-        start = time.perf_counter()
-        fn()
-        _sync()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+    """Median wall seconds of ``fn`` over ``repeats`` calls after one untimed call."""
+    return interleaved_medians({"call": fn}, repeats)["call"]
 
 
 def interleaved_medians(calls: dict, repeats: int) -> dict:
@@ -142,22 +134,17 @@ def step_costs(cfg: DictConfig, bb: Backbone, inputs, batches: list[int], repeat
 
 
 def energy_alone(cfg: DictConfig, likelihood, obs, logits: torch.Tensor, chunk: int) -> Callable[[], torch.Tensor]:
-    """A call computing the energy's gradient (forward and backward) on fixed decoded ``logits``,
-    without the decoder: in chunks of ``chunk`` objects as the guided step computes it
-    (``backbone.energy_chunk``: each chunk's grids stay in the CPU's caches), or in one pass over
-    the batch (0). Timed by the bench; both give the same gradient to float rounding."""
-    batch = logits.shape[0]
-    step = chunk if chunk > 0 else batch
-    bounds = [(start, min(start + step, batch)) for start in range(0, batch, step)]
-    rows = {bound: observation_rows(obs, *bound) for bound in bounds}
+    """A call computing the guided step's energy (:func:`ray_energy`, its decoder left out) and
+    its gradient on fixed decoded ``logits``: in chunks of ``chunk`` objects as the step computes
+    it (``backbone.energy_chunk``: each chunk's grids stay in the CPU's caches), or in one pass
+    over the batch (0). Timed by the bench; both give the same gradient to float rounding."""
+    energy = ray_energy(lambda lattice_input: lattice_input, obs, cfg.guidance.lambda_f, cfg.guidance.reduction,
+                        cfg.guidance.terms, likelihood.grid_logits, chunk)
 
     def run() -> torch.Tensor:
-        grads = []
-        for bound in bounds:
-            lg = logits[bound[0]:bound[1]].clone().requires_grad_(True)
-            terms = ray_nll_terms(likelihood.grid_logits(lg), rows[bound], cfg.guidance.reduction)
-            grads += torch.autograd.grad((terms["occupancy"] + cfg.guidance.lambda_f * terms["free"]).sum(), lg)
-        return torch.cat(grads)
+        lg = logits.clone().requires_grad_(True)
+        total, _ = energy(lg)
+        return torch.autograd.grad(total.sum(), lg)[0]
 
     return run
 
@@ -330,8 +317,8 @@ def to_markdown(result: dict) -> str:
     bound = result["batching_bound"]
     kinds = sorted({k for st in result["step"].values() for k in st["guided_op_shares"]})
     chunk = result["energy_chunk"]
-    lines += ["", f"energy share of a guided step: {result['energy_share']:.3f} (the energy alone "
-              f"{'in chunks of ' + str(chunk) + ' objects, as the step computes it' if chunk else 'in one pass'}; "
+    how = f"in chunks of {chunk} objects, as the step computes it" if chunk else "in one pass"
+    lines += ["", f"energy share of a guided step: {result['energy_share']:.3f} (the energy alone {how}; "
               f"in one pass over the batch: {result['energy_share_one_pass']:.3f})",
               f"ray build (5 views 256x256, {result['rays']['rays']} rays): {result['rays']['build_s']:.3f} s",
               f"score per object: {result['score']['per_object_s']:.2f} s "

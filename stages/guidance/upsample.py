@@ -44,7 +44,7 @@ def axis_interpolate(values: torch.Tensor, dim: int, factor: int) -> torch.Tenso
     out = values.new_empty(values.shape[:dim] + (n, factor) + values.shape[dim + 1:])
     for a, offset in enumerate(phase_offsets(factor)):
         phase = out.select(dim + 1, a)
-        if offset == 0 or n == 1:
+        if offset == 0:
             phase.copy_(values)
             continue
         edge, inner, neighbour = (0, 1, 0) if offset < 0 else (n - 1, 0, 1)
@@ -67,7 +67,7 @@ def axis_adjoint(grad: torch.Tensor, dim: int, factor: int) -> torch.Tensor:
     out = None
     for a, offset in enumerate(phase_offsets(factor)):
         g, w = phases.select(dim + 1, a), abs(offset)
-        if out is None and offset < 0 and n > 1:
+        if out is None and offset < 0:
             out = _lerp_first_phase(g, dim, w)
             continue
         out = g * (1 - w) if out is None else out.add_(g, alpha=1 - w)

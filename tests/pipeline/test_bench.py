@@ -19,7 +19,7 @@ def test_energy_alone_gives_the_whole_batch_gradient_in_any_chunking(chunk, layo
     obs = BatchedRayObservations.from_list(
         [lik.observe(Rays.make(*random_rays(30, seed)), resolution) for seed in range(batch)], layout)
     logits = torch.randn(batch, resolution, resolution, resolution, generator=torch.Generator().manual_seed(0))
-    cfg = OmegaConf.create({"guidance": {"reduction": "per_ray", "lambda_f": 2.0}})
+    cfg = OmegaConf.create({"guidance": {"reduction": "per_ray", "lambda_f": 2.0, "terms": "both"}})
     expected = logits.clone().requires_grad_(True)
     ray_nll(lik.grid_logits(expected), obs, 2.0, "per_ray").sum().backward()
     grad = energy_alone(cfg, lik, obs, logits, chunk)()
