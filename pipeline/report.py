@@ -1,8 +1,11 @@
 """`python -m pipeline.report table=...`: tables regenerated from the tracked MLflow runs.
 
-Reads the finished child runs of an experiment, keeps the latest finished run per row,
-and writes Markdown, LaTeX (booktabs, best in bold) and CSV under outputs/tables/, plus a
-PNG plot, and prints the Markdown. Rows without a finished run say so.
+Reads the finished child runs of an experiment and keeps, per row, the latest finished run
+of each benchmark seed (`seed`: views, noise and scoring samples). A row run with one seed
+shows its values; a row run with several (`seed=0,1,2 -m` added to any sweep) shows the mean
+and the sample standard deviation over its seeds. Writes Markdown, LaTeX (booktabs, best mean
+in bold) and CSV under outputs/tables/, plus a PNG plot, and prints the Markdown. Rows
+without a finished run say so.
 """
 from __future__ import annotations
 
@@ -20,6 +23,7 @@ from pipeline.config import CONF_DIR
 
 LOWER_IS_BETTER = {"cd": True, "sd": True, "perceptual": True, "iou": False}
 CAPTION_PARAMS = ("score.num_points", "render.novel_views", "render.novel_min_angle")
+SEED = "params.seed"
 
 
 def levels() -> list[str]:
@@ -34,19 +38,23 @@ NOT_SHOWN = "—"
 
 @dataclass
 class Cell:
-    """One metric value (None when the run is missing, or when ``shown`` is false: left out by
-    design)."""
+    """One metric: its mean over the row's seeds (None when the run is missing, or when ``shown``
+    is false: left out by design), the sample standard deviation when ``seeds`` > 1."""
 
     value: float | None
     shown: bool = True
+    spread: float | None = None
+    seeds: int = 1
 
     def fmt(self) -> str:
-        """Three significant digits, '—' for a cell left out by design, or 'missing'."""
+        """Three significant digits (then ' ± ' and the spread's two), '—' for a cell left out
+        by design, or 'missing'."""
         if not self.shown:
             return NOT_SHOWN
         if self.value is None or not math.isfinite(self.value):
             return "missing"
-        return f"{self.value:.3g}" if abs(self.value) < 1000 else f"{self.value:.0f}"
+        text = f"{self.value:.3g}" if abs(self.value) < 1000 else f"{self.value:.0f}"
+        return text if self.spread is None else f"{text} ± {self.spread:.2g}"
 
 
 def latest_runs(uri: str, experiment: str):
@@ -70,19 +78,41 @@ def perceptual_column(frame) -> str:
     return "metrics.lpips"
 
 
-def _pick(frame, **params) -> dict | None:
+def latest_per_seed(frame) -> list[dict]:
+    """The newest run of each seed in ``frame`` (ordered newest first), newest first; frames
+    without a seed column count as one seed."""
+    if SEED not in frame.columns:
+        return [frame.iloc[0].to_dict()] if not frame.empty else []
+    return [run.to_dict() for _, run in frame.drop_duplicates(SEED, keep="first").iterrows()]
+
+
+def _pick(frame, **params) -> list[dict]:
+    """The runs of one row (``params`` all equal), the newest of each seed."""
     sel = frame
     for k, v in params.items():
         col = f"params.{k}"
         if col not in sel.columns:
-            return None
+            return []
         sel = sel[sel[col] == str(v)]
-    return None if sel.empty else sel.iloc[0].to_dict()
+    return latest_per_seed(sel)
 
 
-def _values(run: dict | None, perceptual: str) -> dict[str, Cell]:
+def _cell(values: list[float]) -> Cell:
+    """Mean and, over several seeds, sample standard deviation of one metric's finite values."""
+    finite = [v for v in values if math.isfinite(v)]
+    if not finite:
+        return Cell(None)
+    mean = sum(finite) / len(finite)
+    if len(finite) == 1:
+        return Cell(mean)
+    spread = math.sqrt(sum((v - mean) ** 2 for v in finite) / (len(finite) - 1))
+    return Cell(mean, spread=spread, seeds=len(finite))
+
+
+def _values(runs: list[dict], perceptual: str) -> dict[str, Cell]:
+    """The row's cells: each metric over its runs (one per seed)."""
     cols = {"cd": "metrics.cd", "sd": "metrics.sd", "perceptual": perceptual, "iou": "metrics.iou"}
-    return {k: Cell(None if run is None or c not in run or run[c] is None else float(run[c])) for k, c in cols.items()}
+    return {k: _cell([float(r[c]) for r in runs if r.get(c) is not None]) for k, c in cols.items()}
 
 
 def _best(table: dict, metric: str) -> float | None:
@@ -98,6 +128,7 @@ def _tex_cell(cell: Cell, best: float | None) -> str:
     text = cell.fmt()
     if text in ("missing", NOT_SHOWN):
         return "--"
+    text = text.replace(" ± ", " $\\pm$ ")
     return f"\\textbf{{{text}}}" if best is not None and cell.value == best else text
 
 
@@ -106,8 +137,8 @@ def rows_table(frame, perceptual: str, spec: DictConfig) -> dict:
     and the paper's CD / LPIPS alongside when the spec gives them)."""
     rows = []
     for row in spec.rows:
-        run = _pick(frame, ablation_row=row.id)
-        entry = {"label": row.md, "tex": row.tex, "cells": _values(run, perceptual), "found": run is not None}
+        runs = _pick(frame, ablation_row=row.id)
+        entry = {"label": row.md, "tex": row.tex, "cells": _values(runs, perceptual), "found": bool(runs)}
         if "paper_cd" in row:
             entry["paper"] = {"cd": row.paper_cd, "lpips": row.paper_lpips}
         rows.append(entry)
@@ -121,28 +152,33 @@ def table1(frame, perceptual: str, spec: DictConfig) -> dict:
         cells = {}
         for level in level_names:
             if method.name == "prior" and level != spec.single_view_only_at:
-                cells.update({f"{level}.{k}": Cell(None, shown=False) for k in _values(None, perceptual)})
+                cells.update({f"{level}.{k}": Cell(None, shown=False) for k in _values([], perceptual)})
                 continue
-            run = _pick(frame, **{"method.name": method.name, "observability.name": level})
-            for k, c in _values(run, perceptual).items():
+            runs = _pick(frame, **{"method.name": method.name, "observability.name": level})
+            for k, c in _values(runs, perceptual).items():
                 cells[f"{level}.{k}"] = c
         rows.append({"label": method.label, "tex": method.label, "cells": cells, "found": True})
     return {"rows": rows, "metrics": [f"{lv}.{k}" for lv in level_names for k in ("cd", "sd", "perceptual")]}
 
 
 def sweep_table(frame, perceptual: str, spec: DictConfig | None = None) -> dict:
-    """Any sweep: one row per distinct combination of the swept knobs (latest run each)."""
+    """Any sweep: one row per distinct combination of the swept knobs other than the seed (the
+    newest run of each seed)."""
     param_cols = [c for c in frame.columns if c.startswith("params.") and not c.startswith("params.sweep.")
-                  and frame[c].nunique(dropna=True) > 1]
+                  and c != SEED and frame[c].nunique(dropna=True) > 1]
     rows, seen = [], set()
     for _, run in frame.iterrows():
         ident = tuple(str(run[c]) for c in param_cols)
         if ident in seen:
             continue
         seen.add(ident)
-        label = ", ".join(f"{c[7:]}={v}" for c, v in zip(param_cols, ident)) or run.get("tags.mlflow.runName", "run")
-        rows.append({"label": label, "tex": label.replace("_", "\\_"), "cells": _values(run.to_dict(), perceptual), "found": True,
-                     "sort": ident})
+        same = frame[(frame[param_cols].astype(str) == list(ident)).all(axis=1)] if param_cols else frame
+        runs = latest_per_seed(same)
+        label = ", ".join(f"{c[7:]}={v}" for c, v in zip(param_cols, ident)) or (
+            "seeds " + ", ".join(sorted((str(r[SEED]) for r in runs), key=_num)) if len(runs) > 1
+            else run.get("tags.mlflow.runName", "run"))
+        rows.append({"label": label, "tex": label.replace("_", "\\_"), "cells": _values(runs, perceptual),
+                     "found": True, "sort": ident})
     rows.sort(key=lambda r: tuple(_num(v) for v in r["sort"]))
     return {"rows": rows, "metrics": ["cd", "sd", "perceptual", "iou"], "knobs": [c[7:] for c in param_cols]}
 
@@ -185,20 +221,38 @@ def to_latex(name: str, table: dict, perceptual_name: str) -> str:
     head = " & ".join(_header(m, perceptual_name).replace("_", "\\_").replace("↓", "$\\downarrow$").replace("↑", "$\\uparrow$")
                       for m in metrics)
     body = [" & ".join([r["tex"]] + [_tex_cell(r["cells"][m], best[m]) for m in metrics]) + " \\\\" for r in table["rows"]]
-    caption = table.get("caption", "").replace("_", "\\_").replace(">=", "$\\geq$")
+    caption = table.get("caption", "").replace("_", "\\_").replace(">=", "$\\geq$").replace("±", "$\\pm$")
     return "\n".join(["\\begin{table}[t]", "\\centering", f"\\caption{{{name}: {caption}}}",
                       f"\\begin{{tabular}}{{l{'c' * len(metrics)}}}", "\\toprule", f"Row & {head} \\\\", "\\midrule",
                       *body, "\\bottomrule", "\\end{tabular}", "\\end{table}"]) + "\n"
 
 
+def _seed_counts(table: dict) -> list[int]:
+    """Per row, how many seeds its cells average (1 for a row of one run or none)."""
+    return [max((c.seeds for c in r["cells"].values()), default=1) for r in table["rows"]]
+
+
 def to_csv(table: dict) -> str:
-    """CSV with one column per metric (empty when missing)."""
+    """CSV with one column per metric (the mean; empty when missing); when a row averages
+    several seeds, also each metric's sample standard deviation (``<metric>_std``) and ``seeds``."""
+    metrics, counts = table["metrics"], _seed_counts(table)
+    spread = max(counts, default=1) > 1
     buf = io.StringIO()
     w = csv.writer(buf)
-    w.writerow(["row"] + table["metrics"])
-    for r in table["rows"]:
-        w.writerow([r["label"]] + ["" if r["cells"][m].value is None else r["cells"][m].value for m in table["metrics"]])
+    w.writerow(["row"] + metrics + ([f"{m}_std" for m in metrics] + ["seeds"] if spread else []))
+    for r, n in zip(table["rows"], counts):
+        cells = [r["cells"][m] for m in metrics]
+        line = [r["label"]] + ["" if c.value is None else c.value for c in cells]
+        if spread:
+            line += ["" if c.spread is None else c.spread for c in cells] + [n]
+        w.writerow(line)
     return buf.getvalue()
+
+
+def _column(table: dict, metric: str) -> tuple[list[float], list[float]]:
+    """One metric's means (NaN where missing) and spreads (0 where one seed) down the rows."""
+    cells = [r["cells"][metric] for r in table["rows"]]
+    return [c.value or float("nan") for c in cells], [c.spread or 0.0 for c in cells]
 
 
 def plot(table: dict, perceptual_name: str, path: Path) -> None:
@@ -211,15 +265,16 @@ def plot(table: dict, perceptual_name: str, path: Path) -> None:
     labels = [r["label"] for r in table["rows"]]
     key_cd = "cd" if "cd" in table["metrics"] else "high.cd"
     key_p = "perceptual" if "perceptual" in table["metrics"] else "high.perceptual"
-    cd = [r["cells"][key_cd].value or float("nan") for r in table["rows"]]
-    pe = [r["cells"][key_p].value or float("nan") for r in table["rows"]]
+    (cd, cd_err), (pe, pe_err) = _column(table, key_cd), _column(table, key_p)
     fig, ax = plt.subplots(figsize=(max(6, len(labels) * 1.3), 4))
     x = range(len(labels))
-    ax.plot(x, cd, "o-", color="tab:blue", label="CD x1e3")
+    ax.errorbar(x, cd, yerr=cd_err, fmt="o-", color="tab:blue", capsize=3, label="CD x1e3")
     ax.set_ylabel("CD x1e3", color="tab:blue")
     ax2 = ax.twinx()
-    ax2.plot(x, pe, "s--", color="tab:red", label=perceptual_name)
+    ax2.errorbar(x, pe, yerr=pe_err, fmt="s--", color="tab:red", capsize=3, label=perceptual_name)
     ax2.set_ylabel(perceptual_name, color="tab:red")
+    if any(cd_err) or any(pe_err):
+        ax.set_title("error bars: sample standard deviation over benchmark seeds", fontsize=9)
     ax.set_xticks(list(x))
     ax.set_xticklabels(labels, rotation=20, ha="right", fontsize=8)
     fig.tight_layout()
@@ -239,6 +294,16 @@ def caption(template: str, frame, perceptual_name: str) -> str:
     return template.format(perceptual=perceptual_name, **values)
 
 
+def seeds_sentence(table: dict, frame) -> str:
+    """How the cells aggregate seeds, when some row ran more than one (else nothing)."""
+    counts = {n for n, r in zip(_seed_counts(table), table["rows"]) if r["found"]}
+    if max(counts, default=1) < 2:
+        return ""
+    seeds = ", ".join(sorted(set(frame[SEED].dropna()), key=_num))
+    over = f"{counts.pop()} benchmark seeds" if len(counts) == 1 else "each row's benchmark seeds (no spread: one seed)"
+    return f" Mean ± sample standard deviation over {over} (seed = {seeds})."
+
+
 def build(table_name: str, uri: str, experiment: str, cfg: DictConfig) -> tuple[dict, str]:
     """The table structure (with its caption) and the perceptual metric's display name."""
     frame = latest_runs(uri, experiment)
@@ -250,7 +315,7 @@ def build(table_name: str, uri: str, experiment: str, cfg: DictConfig) -> tuple[
     spec = cfg.tables.get(table_name)
     builder = table1 if table_name == "table1" else rows_table if spec is not None and "rows" in spec else sweep_table
     table = builder(frame, col, spec)
-    table["caption"] = caption(cfg.caption, frame, name)
+    table["caption"] = caption(cfg.caption, frame, name) + seeds_sentence(table, frame)
     return table, name
 
 

@@ -1,9 +1,12 @@
-"""Report tables from a frame of runs: row structure, missing rows, output names, captions."""
+"""Report tables from a frame of runs: row structure, missing rows, output names, captions, seeds."""
 from __future__ import annotations
+
+import csv
+import io
 
 import pandas as pd
 
-from pipeline.report import caption, levels, rows_table, write_all
+from pipeline.report import caption, levels, rows_table, seeds_sentence, sweep_table, to_csv, write_all
 from tests.conftest import compose_config
 
 
@@ -40,3 +43,46 @@ def test_table1_leaves_the_single_view_prior_out_at_several_views_and_says_missi
     prior, ours = rows["Prior (SAM 3D role)"], rows["Ours"]
     assert prior["low.cd"].fmt() == "21" and prior["high.cd"].fmt() == "—" and prior["medium.sd"].fmt() == "—"
     assert ours["high.cd"].fmt() == "4" and ours["low.cd"].fmt() == "missing"
+
+
+def _seeded_frame() -> pd.DataFrame:
+    """Newest run first: three seeds of row 1 (and an older rerun of its seed 0), one of row 2."""
+    return pd.DataFrame({"params.ablation_row": ["1_baseline"] * 4 + ["2_lambda_g4"],
+                         "params.seed": ["0", "1", "2", "0", "0"], "metrics.cd": [10.0, 12.0, 14.0, 99.0, 5.0],
+                         "metrics.sd": [20.0] * 5, "metrics.iou": [0.5] * 5, "metrics.stlpips_alex": [0.2] * 5})
+
+
+def test_a_row_of_several_seeds_shows_the_mean_and_spread_of_their_newest_runs(tmp_path):
+    cfg = compose_config(name="report")
+    frame = _seeded_frame()
+    table = rows_table(frame, "metrics.stlpips_alex", cfg.tables.table2)
+    table["caption"] = seeds_sentence(table, frame)
+    baseline, stronger = table["rows"][0]["cells"]["cd"], table["rows"][1]["cells"]["cd"]
+    assert (baseline.value, baseline.spread, baseline.seeds) == (12.0, 2.0, 3)
+    assert baseline.fmt() == "12 ± 2" and stronger.fmt() == "5" and table["rows"][0]["cells"]["sd"].fmt() == "20 ± 0"
+    md = write_all("table2", table, "stlpips_alex", tmp_path)
+    assert "| 12 ± 2 |" in md and "each row's benchmark seeds" in md and "seed = 0, 1, 2" in md
+    assert "12 $\\pm$ 2" in (tmp_path / "table2.tex").read_text()
+    rows = list(csv.DictReader(io.StringIO((tmp_path / "table2.csv").read_text())))
+    assert (rows[0]["cd"], rows[0]["cd_std"], rows[0]["seeds"]) == ("12.0", "2.0", "3")
+    assert (rows[1]["cd"], rows[1]["cd_std"], rows[1]["seeds"]) == ("5.0", "", "1")
+
+
+def test_one_seed_per_row_keeps_plain_values_and_no_spread_columns():
+    cfg = compose_config(name="report")
+    frame = _seeded_frame().iloc[[0, 4]]
+    table = rows_table(frame, "metrics.stlpips_alex", cfg.tables.table2)
+    assert table["rows"][0]["cells"]["cd"].fmt() == "10" and seeds_sentence(table, frame) == ""
+    assert to_csv(table).splitlines()[0] == "row,cd,sd,perceptual,iou"
+
+
+def test_a_sweep_table_groups_seeds_instead_of_making_rows_of_them():
+    frame = pd.DataFrame({"params.guidance.lambda_g": ["64", "64", "512", "512"], "params.seed": ["0", "1", "0", "1"],
+                          "metrics.cd": [4.0, 6.0, 3.0, 3.0], "metrics.sd": [1.0] * 4, "metrics.iou": [0.8] * 4,
+                          "metrics.stlpips_alex": [0.1] * 4})
+    table = sweep_table(frame, "metrics.stlpips_alex")
+    assert [r["label"] for r in table["rows"]] == ["guidance.lambda_g=64", "guidance.lambda_g=512"]
+    assert [r["cells"]["cd"].fmt() for r in table["rows"]] == ["5 ± 1.4", "3 ± 0"]
+    assert table["knobs"] == ["guidance.lambda_g"]
+    only_seeds = sweep_table(frame[frame["params.guidance.lambda_g"] == "64"], "metrics.stlpips_alex")
+    assert [r["label"] for r in only_seeds["rows"]] == ["seeds 0, 1"] and only_seeds["knobs"] == []
