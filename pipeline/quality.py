@@ -2,8 +2,9 @@
 measured against reference rows that bound them.
 
 Prints and writes outputs/quality/quality.{json,md} and a copy named after the dataset and
-level, quality_<dataset>_<level>.{json,md} (and prior_sheet.png), for the configured dataset,
-observability level and method (any override applies):
+level, quality_<dataset>_<level>.{json,md} (then _base<b> and _seed<s> where the object stream
+``dataset.base_seed`` or the benchmark ``seed`` is not 0), and prior_sheet.png, for the
+configured dataset, observability level and method (any override applies):
 
 - ceiling: the ground truth's occupancy encoded and decoded by the backbone's VAE (what its
   decoder can represent at best); ``vae_iou`` is its IoU;
@@ -163,6 +164,16 @@ def to_markdown(r: dict) -> str:
             f"(shuffled CD {r['shuffled_cd']:.2f})\n")
 
 
+def named_stem(cfg: DictConfig) -> str:
+    """The kept copy's name: dataset and level, then the object stream and the benchmark seed
+    where they are not 0, so validation runs and other seeds never overwrite the evaluation's."""
+    stem = f"quality_{cfg.dataset.name}_{cfg.observability.name}"
+    base_seed = OmegaConf.select(cfg, "dataset.base_seed", default=0)
+    if base_seed:
+        stem += f"_base{base_seed}"
+    return stem + (f"_seed{cfg.seed}" if cfg.seed else "")
+
+
 @hydra.main(config_path="../conf", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     """Measure and report."""
@@ -173,7 +184,7 @@ def main(cfg: DictConfig) -> None:
     result = summarise(cfg, outcome, reference_rows(experiment), shuffled_cd(experiment))
     out = Path(cfg.paths.outputs) / "quality"
     md = to_markdown(result)
-    for stem in ("quality", f"quality_{cfg.dataset.name}_{cfg.observability.name}"):
+    for stem in ("quality", named_stem(cfg)):
         write_report(out, stem, result, md)
     run = experiment.executor.runs[experiment.graph.results[BASELINE_PREFIX]]
     labels = [f"{o.object_id}   CD {row['cd']:.2f}" for o, row in zip(experiment.objects, outcome.prior_rows)]

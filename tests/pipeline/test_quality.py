@@ -56,3 +56,11 @@ def test_reported_energies_equal_a_fresh_count(quality_store):
         gt = occupancy_logits(torch.from_numpy(occupancy_grid(load_mesh(views.gt_path), cfg.backbone.grid_resolution)))
         assert row["gt_energy_per_ray"] == pytest.approx(_energy(likelihood, gt, fresh), rel=1e-5)
     assert [r["gt_energy_per_ray"] for r in rows] == [o["gt_energy_per_ray"] for o in result["per_object"]]
+
+
+def test_copies_of_validation_runs_and_other_seeds_keep_their_own_names():
+    from pipeline.quality import named_stem
+
+    assert named_stem(compose_config()) == "quality_synthetic30_high"
+    assert named_stem(compose_config(["observability=low", "dataset.base_seed=1"])) == "quality_synthetic30_low_base1"
+    assert named_stem(compose_config(["seed=2"])) == "quality_synthetic30_high_seed2"
