@@ -161,6 +161,13 @@ def table1(frame, perceptual: str, spec: DictConfig) -> dict:
     return {"rows": rows, "metrics": [f"{lv}.{k}" for lv in level_names for k in ("cd", "sd", "perceptual")]}
 
 
+def _unswept_label(runs: list[dict]) -> str:
+    """The label of a sweep's only row: its seeds when it has several, else its run's name."""
+    if len(runs) > 1:
+        return "seeds " + ", ".join(sorted((str(r[SEED]) for r in runs), key=_num))
+    return runs[0].get("tags.mlflow.runName", "run")
+
+
 def sweep_table(frame, perceptual: str, spec: DictConfig | None = None) -> dict:
     """Any sweep: one row per distinct combination of the swept knobs other than the seed (the
     newest run of each seed)."""
@@ -174,9 +181,7 @@ def sweep_table(frame, perceptual: str, spec: DictConfig | None = None) -> dict:
         seen.add(ident)
         same = frame[(frame[param_cols].astype(str) == list(ident)).all(axis=1)] if param_cols else frame
         runs = latest_per_seed(same)
-        label = ", ".join(f"{c[7:]}={v}" for c, v in zip(param_cols, ident)) or (
-            "seeds " + ", ".join(sorted((str(r[SEED]) for r in runs), key=_num)) if len(runs) > 1
-            else run.get("tags.mlflow.runName", "run"))
+        label = ", ".join(f"{c[7:]}={v}" for c, v in zip(param_cols, ident)) or _unswept_label(runs)
         rows.append({"label": label, "tex": label.replace("_", "\\_"), "cells": _values(runs, perceptual),
                      "found": True, "sort": ident})
     rows.sort(key=lambda r: tuple(_num(v) for v in r["sort"]))
