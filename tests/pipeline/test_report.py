@@ -86,3 +86,11 @@ def test_a_sweep_table_groups_seeds_instead_of_making_rows_of_them():
     assert table["knobs"] == ["guidance.lambda_g"]
     only_seeds = sweep_table(frame[frame["params.guidance.lambda_g"] == "64"], "metrics.stlpips_alex")
     assert [r["label"] for r in only_seeds["rows"]] == ["seeds 0, 1"] and only_seeds["knobs"] == []
+
+
+def test_every_job_logs_the_seed_the_report_groups_by():
+    from pipeline.__main__ import knob_params
+    from pipeline.report import SEED
+
+    params = knob_params(compose_config(["seed=3"]), {})
+    assert params[SEED.removeprefix("params.")] == 3
