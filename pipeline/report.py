@@ -12,6 +12,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import statistics
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -102,11 +103,9 @@ def _cell(values: list[float]) -> Cell:
     finite = [v for v in values if math.isfinite(v)]
     if not finite:
         return Cell(None)
-    mean = sum(finite) / len(finite)
     if len(finite) == 1:
-        return Cell(mean)
-    spread = math.sqrt(sum((v - mean) ** 2 for v in finite) / (len(finite) - 1))
-    return Cell(mean, spread=spread, seeds=len(finite))
+        return Cell(finite[0])
+    return Cell(statistics.mean(finite), spread=statistics.stdev(finite), seeds=len(finite))
 
 
 def _values(runs: list[dict], perceptual: str) -> dict[str, Cell]:
@@ -173,14 +172,10 @@ def sweep_table(frame, perceptual: str, spec: DictConfig | None = None) -> dict:
     newest run of each seed)."""
     param_cols = [c for c in frame.columns if c.startswith("params.") and not c.startswith("params.sweep.")
                   and c != SEED and frame[c].nunique(dropna=True) > 1]
-    rows, seen = [], set()
-    for _, run in frame.iterrows():
-        ident = tuple(str(run[c]) for c in param_cols)
-        if ident in seen:
-            continue
-        seen.add(ident)
-        same = frame[(frame[param_cols].astype(str) == list(ident)).all(axis=1)] if param_cols else frame
-        runs = latest_per_seed(same)
+    idents = [tuple(str(v) for v in values) for values in frame[param_cols].itertuples(index=False)]
+    rows = []
+    for ident in dict.fromkeys(idents):
+        runs = latest_per_seed(frame[[i == ident for i in idents]])
         label = ", ".join(f"{c[7:]}={v}" for c, v in zip(param_cols, ident)) or _unswept_label(runs)
         rows.append({"label": label, "tex": label.replace("_", "\\_"), "cells": _values(runs, perceptual),
                      "found": True, "sort": ident})
