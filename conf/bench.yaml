@@ -10,7 +10,7 @@ bench:
   methods: [prior, spacecontrol, mv, tto, ours, ours_mv]
   table2:
     enabled: false      # true: also time `python -m pipeline +ablation=table2 -m` from an empty cache (renders
-                        # included), then fully cached, in a fresh temporary store (about 12 minutes on 2 cores)
+                        # included), then fully cached, in a fresh temporary store (about 13 minutes on 2 cores)
     overrides: []       # extra overrides of that sweep (the tests pass debug sizes)
 tracking:
   enabled: false

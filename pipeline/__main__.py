@@ -13,7 +13,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from pipeline import config as _config  # noqa: F401  (registers ${repo_root:})
-from pipeline.summary import aggregate, format_summary, observation_line, observation_totals
+from pipeline.summary import aggregate, format_summary, observation_line, observation_totals, seconds_line
 from pipeline.sweeps import job_name, job_values, param_key
 
 KNOBS = ("method.name", "backbone.name", "dataset.name", "observability.name", "guidance.lambda_g",
@@ -86,6 +86,7 @@ def run_job(cfg: DictConfig) -> dict:
         _raise_if_interrupted()
         metrics = aggregate(outcome.rows) | aggregate(outcome.prior_rows, "prior_")
         metrics.update({f"computed.{k}": float(v) for k, v in outcome.computed.items()})
+        metrics.update({f"seconds.{k}": v for k, v in outcome.seconds.items()})
         metrics.update(observation_totals(experiment.observation_counts))
         note = _perceptual_note(experiment)
         if run is not None:
@@ -100,6 +101,8 @@ def run_job(cfg: DictConfig) -> dict:
     print(format_summary(metrics, note))
     if experiment.observation_counts:
         print(observation_line(experiment.observation_counts))
+    if spent := seconds_line(outcome.seconds):
+        print(spent)
     if run is not None:
         print(f"MLflow run {run.run_id} in experiment '{experiment_name}' at {uri}")
         print(f"compare runs: {ui_hint(uri, run.experiment_id)}")

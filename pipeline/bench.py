@@ -12,7 +12,9 @@ seconds they need at least at the matmul rate), methods.<name>.per_object_s, pea
 machine it ran on, and bfloat16.{unguided_s, guided_s, speedup_unguided, speedup_guided} at the
 largest batch (the same step under bfloat16 autocast, only where the device computes bfloat16
 natively; null otherwise), and with ``bench.table2.enabled=true`` table2.{cold_s, cached_s}: the
-Table 2 sweep from an empty cache and then fully cached, as a user runs it (null otherwise).
+Table 2 sweep from an empty cache and then fully cached, as a user runs it, with
+table2.cold_stages_s (each stage node's computing seconds summed over the cold sweep's jobs;
+null otherwise).
 The step measurements of every batch are timed in turns, so that their ratios (the batching
 gain included) survive a host whose speed drifts between minutes.
 """
@@ -287,14 +289,30 @@ def table2_times(cfg: DictConfig) -> dict | None:
             if proc.returncode != 0:
                 raise RuntimeError(f"the Table 2 sweep failed ({' '.join(args[1:])}): {proc.stderr[-2000:]}")
             times[name] = time.perf_counter() - start
+            if name == "cold_s":
+                times["cold_stages_s"] = _sweep_stage_seconds(store)
     return times
+
+
+def _sweep_stage_seconds(store: str) -> dict[str, float]:
+    """Where a sweep's time went: each stage node's computing seconds (its jobs' `seconds.<node>`
+    metrics) summed over the Table 2 jobs of the store's MLflow store, largest first."""
+    from pipeline.report import latest_runs
+    from pipeline.tracking import default_tracking_uri
+
+    frame = latest_runs(default_tracking_uri(store), "table2")
+    prefix = "metrics.seconds."
+    totals = {c.removeprefix(prefix): float(frame[c].sum()) for c in frame.columns if c.startswith(prefix)}
+    return dict(sorted(totals.items(), key=lambda kv: -kv[1]))
 
 
 def _table2_line(result: dict) -> str:
     t = result.get("table2")
     if t is None:
-        return "Table 2 sweep: not timed (bench.table2.enabled=true times it, about 12 minutes)"
-    return f"Table 2 sweep: {t['cold_s']:.0f} s from an empty cache (renders included), {t['cached_s']:.1f} s fully cached"
+        return "Table 2 sweep: not timed (bench.table2.enabled=true times it, about 13 minutes on 2 cores)"
+    stages = ", ".join(f"{name} {sec:.0f}" for name, sec in t["cold_stages_s"].items() if sec >= 0.5)
+    return (f"Table 2 sweep: {t['cold_s']:.0f} s from an empty cache (renders included), {t['cached_s']:.1f} s fully "
+            f"cached; the cold sweep's stage seconds summed over its jobs: {stages}")
 
 
 def _bfloat16_line(result: dict) -> str:

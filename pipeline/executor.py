@@ -9,6 +9,7 @@ is `stage_key` of the module's declaration under the node's config and its upstr
 from __future__ import annotations
 
 import contextlib
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import ModuleType
@@ -76,7 +77,8 @@ class Graph:
 
 @dataclass
 class NodeRun:
-    """What one node resolved to: its config, declaration, key, entry folders and computed count."""
+    """What one node resolved to: its config, declaration, key, entry folders, how many entries it
+    computed and the wall seconds that took (its inputs' loading included; 0 when all were cached)."""
 
     node: Node
     cfg: DictConfig
@@ -84,6 +86,7 @@ class NodeRun:
     key: StageKey
     entries: list[Path]
     computed: int = 0
+    seconds: float = 0.0
 
 
 def declaration(module: ModuleType, cfg: DictConfig) -> Stage:
@@ -159,12 +162,14 @@ class Executor:
         run.computed = len(todo)
         size = max(1, int(OmegaConf.select(run.cfg, stage.batch))) if stage.batch else 1
         ctx = self.ctx.with_cfg(run.cfg)
+        began = time.perf_counter()
         with tqdm(total=len(objects), initial=len(objects) - len(todo), desc=run.node.name, disable=not show,
                   unit="object", dynamic_ncols=True) as bar:
             for start in range(0, len(todo), size):
                 batch = todo[start:start + size]
                 self._compute_batch(run, ctx, [i for i, _ in batch], [o for _, o in batch])
                 bar.update(len(batch))
+        run.seconds = time.perf_counter() - began if todo else 0.0
 
     def _compute_batch(self, run: NodeRun, ctx: Context, indices: list[int], objects: list) -> None:
         """One compute call; its entries are published together, or none of them on an error."""
@@ -214,4 +219,9 @@ class Executor:
     def computed(self) -> dict[str, int]:
         """How many entries each node computed (0 everywhere for a fully cached run)."""
         return {name: run.computed for name, run in self.runs.items()}
+
+    @property
+    def seconds(self) -> dict[str, float]:
+        """Wall seconds each node spent computing its missing entries (where a run's time went)."""
+        return {name: run.seconds for name, run in self.runs.items()}
 

@@ -20,12 +20,13 @@ from stages.observations import files_digest, load_user_observation, observation
 @dataclass
 class Outcome:
     """What an experiment produced: per-object metrics of the method and of the baseline, each
-    node's key and how many entries each node computed."""
+    node's key, how many entries each node computed and the wall seconds that took."""
 
     rows: list[dict]
     prior_rows: list[dict]
     keys: dict[str, str]
     computed: dict[str, int]
+    seconds: dict[str, float]
 
 
 class Experiment:
@@ -68,4 +69,4 @@ class Experiment:
         """Run (or reuse) every node; the method's and the baseline's per-object metrics."""
         ex = self.executor
         ex.run()
-        return Outcome(ex.rows(METHOD_PREFIX), ex.rows(BASELINE_PREFIX), ex.keys, ex.computed)
+        return Outcome(ex.rows(METHOD_PREFIX), ex.rows(BASELINE_PREFIX), ex.keys, ex.computed, ex.seconds)

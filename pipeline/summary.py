@@ -109,3 +109,12 @@ def observation_line(counts: dict[str, dict]) -> str:
     return (f"observation files: {int(t['observations.rays'])} rays kept; dropped {int(t['observations.dropped_nonfinite'])} "
             f"non-finite points and {int(t['observations.dropped_invalid_depth'])} negative or non-finite depth pixels "
             f"(most in {worst[1]['file']}; per file: observations.csv)")
+
+
+def seconds_line(seconds: dict[str, float], at_least: float = 0.5) -> str:
+    """One line on where a run's time went: each node that computed for ``at_least`` seconds,
+    largest first ('' when every entry was cached)."""
+    spent = sorted(((s, name) for name, s in seconds.items() if s >= at_least), reverse=True)
+    if not spent:
+        return ""
+    return "computed in: " + ", ".join(f"{name} {s:.0f} s" if s >= 10 else f"{name} {s:.1f} s" for s, name in spent)

@@ -49,6 +49,12 @@ def test_table2_rows_compose(row):
     assert cfg.ablation_row == row
 
 
+@pytest.mark.parametrize("ablation", ["table2", "table2_subvoxel"])
+def test_table2_computes_no_prior_branch_unless_asked(ablation):
+    assert not compose_config([f"+ablation={ablation}"]).summary.prior_baseline
+    assert compose_config([f"+ablation={ablation}", "summary.prior_baseline=true"]).summary.prior_baseline
+
+
 def test_table2_rows_are_cumulative():
     rows = [compose_config(["+ablation=table2", f"+table2_row={r}"]) for r in _options("table2_row")]
     assert [(r.guidance.lambda_g, r.guidance.lambda_f, r.sampler.steps, r.guidance.schedule) for r in rows] == [

@@ -22,6 +22,7 @@ def test_single_run_prints_summary_and_tracks(store):
     proc = run_pipeline(["debug=default"], store)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "CD x1e3" in proc.stdout and "prior (same objects" in proc.stdout and "MLflow run" in proc.stdout
+    assert "computed in: " in proc.stdout and "align_score" in proc.stdout.split("computed in: ")[1].splitlines()[0]
     runs = _runs(store, "obsguide")
     assert len(runs) == 1 and runs.iloc[0]["status"] == "FINISHED"
     row = runs.iloc[0]
@@ -44,7 +45,10 @@ def test_rerun_recomputes_nothing_and_prior_is_free(store):
     runs = _runs(store, "obsguide").sort_values("start_time")
     last = runs.iloc[-1]
     computed = [c for c in runs.columns if c.startswith("metrics.computed.")]
-    assert computed and all(last[c] == 0 for c in computed)
+    assert computed and all(last[c] == 0 for c in computed) and "computed in: " not in proc.stdout
+    first = runs.iloc[0]
+    assert first["metrics.seconds.sample"] > 0 and first["metrics.seconds.align_score"] > 0, "a run logs where its time went"
+    assert all(last[c.replace(".computed.", ".seconds.")] == 0 for c in computed)
     assert sorted((store / "cache" / "_figures").iterdir()) == drawn and drawn and "figures logged: figures/" in proc.stdout, "a cached run logs the pages drawn before"
     proc = run_pipeline(["debug=default", "method=prior"], store)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -68,6 +72,9 @@ def test_table2_sweep_and_report(table2_store):
     assert len(parents) == 1 and len(children) == 5
     assert set(children["tags.mlflow.parentRunId"]) == {parents.iloc[0]["run_id"]}
     assert sorted(children["params.ablation_row"]) == ["1_baseline", "2_lambda_g4", "3_lambda_f2", "4_steps200", "5_cooldown"]
+    logged = children.dropna(axis=1, how="all").columns
+    assert "metrics.cd" in logged and not any(c.startswith("metrics.prior_") or c.endswith("_prior") for c in logged), \
+        "Table 2's rows compute no prior branch"
     report = run_pipeline(["table=table2"], store, module="pipeline.report")
     assert report.returncode == 0, report.stderr[-3000:]
     md = (store / "tables" / "table2.md").read_text()
@@ -172,6 +179,8 @@ def test_bench_writes_every_measured_key(tmp_path):
     assert set(bench["methods"]) == {"prior", "spacecontrol", "mv", "tto", "ours", "ours_mv"}
     assert bench["peak_rss_mb"] > 0 and "guided GFLOP/s" in (tmp_path / "bench" / "bench.md").read_text()
     assert bench["table2"]["cold_s"] > bench["table2"]["cached_s"] > 0, "the cached sweep reuses the cold one's entries"
+    stages = bench["table2"]["cold_stages_s"]
+    assert stages["sample"] > 0 and stages["align_score"] > 0 and sum(stages.values()) < bench["table2"]["cold_s"]
     from stages.backbones.base import bf16_supported
 
     if bf16_supported("cpu"):

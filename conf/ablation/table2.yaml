@@ -14,6 +14,8 @@ table2:
   through_network: true
   final_steps: 0
   fill_hidden: 0.0         # the paper decodes its sample as it is (no hidden-cavity filling)
+summary:
+  prior_baseline: false    # the rows are guided variants: no prior branch (summary.prior_baseline=true adds it)
 guidance:
   likelihood: ${table2.likelihood}
   through_network: ${table2.through_network}

@@ -14,6 +14,8 @@ table2:
   through_network: false
   final_steps: 20
   fill_hidden: 0.0         # the paper's rows: no hidden-cavity filling
+summary:
+  prior_baseline: false    # the rows are guided variants: no prior branch (summary.prior_baseline=true adds it)
 guidance:
   likelihood: ${table2.likelihood}
   through_network: ${table2.through_network}

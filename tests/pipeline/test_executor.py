@@ -3,6 +3,7 @@ all-or-nothing batches and artifact release, without any science."""
 from __future__ import annotations
 
 import json
+import time
 import types
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,6 +15,7 @@ from pipeline.cache import Cache
 from pipeline.context import Context
 from pipeline.executor import Executor, Graph, Node
 from pipeline.stage import Stage
+from pipeline.summary import seconds_line
 
 CALLS: list[tuple[str, list[str]]] = []
 
@@ -76,6 +78,7 @@ def test_keys_reuse_and_batching(tmp_path):
     again = _executor(tmp_path, _graph(), batch=3)
     again.run()
     assert CALLS == [] and again.computed == {"count": 0, "double": 0} and again.keys == ex.keys
+    assert again.seconds == {"count": 0.0, "double": 0.0}
     changed = _executor(tmp_path, _graph(), scale=2)
     assert changed.resolve()["count"].key != ex.keys["count"]
     assert changed.resolve()["double"].key != ex.keys["double"]
@@ -121,3 +124,20 @@ def test_an_optional_node_runs_only_when_a_later_node_reads_it(tmp_path):
     read = _executor(tmp_path, Graph((Node("count", COUNT, optional=True), Node("double", DOUBLE))))
     read.run()
     assert set(read.runs) == {"count", "double"} and set(read.resolve()) == {"count", "double"}
+
+
+def _slow_compute(ctx, objects, upstream, out_dirs):
+    time.sleep(0.05 * len(objects))
+    _count_compute(ctx, objects, upstream, out_dirs)
+
+
+def test_each_node_reports_the_seconds_it_spent_computing(tmp_path):
+    slow = _module("toy_slow", Stage("count", 1, reads=("scale",), writes=("n.json",)), _slow_compute, COUNT.load)
+    ex = _executor(tmp_path, Graph((Node("count", slow), Node("double", DOUBLE)), {"": "double"}))
+    ex.run()
+    assert ex.seconds["count"] >= 0.15 > ex.seconds["double"] > 0.0
+
+
+def test_the_seconds_line_names_the_nodes_that_took_time_largest_first():
+    assert seconds_line({"decode": 0.2, "sample": 31.4, "align_score": 4.25}) == "computed in: sample 31 s, align_score 4.2 s"
+    assert seconds_line({"sample": 0.0, "decode": 0.0}) == ""
