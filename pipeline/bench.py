@@ -235,7 +235,7 @@ def score_cost(experiment: Experiment, inputs, peak_gflop_per_s: float) -> dict:
         start = time.perf_counter()
         res = score_object(logits_to_mesh(lg), load_mesh(views.gt_path), novel.cameras, num_points=cfg.score.num_points,
                            icp=OmegaConf.to_container(cfg.score.icp), chamfer=OmegaConf.to_container(cfg.score.chamfer),
-                           perceptual=perceptual, figure_cameras=None, gt_views=novel.gt_views)
+                           perceptual=perceptual, figure_views=0, gt_views=novel.gt_views)
         totals.append(time.perf_counter() - start)
         for k, v in res.metrics.items():
             if k.startswith("time_"):

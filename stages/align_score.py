@@ -62,7 +62,7 @@ def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
         gt_mesh = load_mesh(views.gt_path)
         result = score_object(decoded.mesh, gt_mesh, novel.cameras, num_points=s.num_points, seed=cfg.seed,
                               icp=OmegaConf.to_container(s.icp), chamfer=OmegaConf.to_container(s.chamfer),
-                              perceptual=perceptual, figure_cameras=novel.cameras[:2] if s.figures else None,
+                              perceptual=perceptual, figure_views=2 if s.figures else 0,
                               gt_views=novel.gt_views)
         metrics = dict(result.metrics)
         metrics["iou"] = voxel_iou(decoded.logits, gt_mesh, cfg.decode.threshold)

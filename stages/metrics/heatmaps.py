@@ -60,11 +60,6 @@ def render_views(mesh: trimesh.Trimesh | None, cameras: list[Camera]) -> np.ndar
     return np.stack([r.rgb for r in render_mesh_views(mesh, cameras)])
 
 
-def render_turntable(mesh: trimesh.Trimesh | None, cameras: list[Camera]) -> np.ndarray:
-    """The views of :func:`render_views` side by side in one image strip."""
-    return np.concatenate(list(render_views(mesh, cameras)), axis=1)
-
-
 def _titled(image: np.ndarray, title: str) -> np.ndarray:
     band = Image.new("RGB", (image.shape[1], _TITLE_HEIGHT), "white")
     ImageDraw.Draw(band).text((3, 1), title, fill="black")
@@ -79,17 +74,21 @@ def color_bar(width: int, vmax: float) -> np.ndarray:
 
 
 def error_figure(pred_mesh_aligned: trimesh.Trimesh | None, gt_mesh_normalised: trimesh.Trimesh,
-                 result: GeometryResult, cameras: list[Camera], vmax: float) -> np.ndarray:
+                 result: GeometryResult, cameras: list[Camera], vmax: float,
+                 gt_views: np.ndarray | None = None) -> np.ndarray:
     """PNG-ready uint8 figure: prediction, GT, pred->GT heatmap on the prediction, GT->pred on the GT.
 
     Meshes and cameras are in the evaluation frame of ``result`` (GT normalised to [-1, 1],
     prediction ICP-aligned to it); an empty prediction gives white prediction rows.
+    ``gt_views``: the ground truth's row already rendered from these views (:func:`render_views`
+    of the GT in any frame with the cameras moved with it), so it is not rendered again.
     """
     pred_heat = None if pred_mesh_aligned is None else heatmap_mesh(
         pred_mesh_aligned, result.pred_points, result.d_pred_to_gt, vmax)
     gt_heat = heatmap_mesh(gt_mesh_normalised, result.gt_points, result.d_gt_to_pred, vmax)
-    rows = [("prediction (aligned)", pred_mesh_aligned), ("ground truth", gt_mesh_normalised),
-            ("prediction -> GT distance, on the prediction", pred_heat),
-            ("GT -> prediction distance, on the GT", gt_heat)]
-    strips = [_titled(render_turntable(mesh, cameras), title) for title, mesh in rows]
+    gt_row = render_views(gt_mesh_normalised, cameras) if gt_views is None else gt_views
+    rows = [("prediction (aligned)", render_views(pred_mesh_aligned, cameras)), ("ground truth", gt_row),
+            ("prediction -> GT distance, on the prediction", render_views(pred_heat, cameras)),
+            ("GT -> prediction distance, on the GT", render_views(gt_heat, cameras))]
+    strips = [_titled(np.concatenate(list(views), axis=1), title) for title, views in rows]
     return np.concatenate([*strips, color_bar(strips[0].shape[1], vmax)], axis=0)

@@ -39,11 +39,13 @@ def camera_in_frame(camera: Camera, to_frame: np.ndarray) -> Camera:
 
 
 def _figure(pred_mesh: trimesh.Trimesh | None, gt_mesh: trimesh.Trimesh, result: GeometryResult,
-            cameras: list[Camera], vmax: float) -> np.ndarray:
+            cameras: list[Camera], vmax: float, gt_views: np.ndarray) -> np.ndarray:
+    """The error figure in the evaluation frame; its GT row is the GT's novel views (the cameras
+    move with the GT, so the frame change leaves those images as they are, to float rounding)."""
     pred_aligned = None if is_empty(pred_mesh) else pred_mesh.copy().apply_transform(result.pred_to_frame)
     gt_normalised = gt_mesh.copy().apply_transform(result.gt_to_frame)
     frame_cameras = [camera_in_frame(c, result.gt_to_frame) for c in cameras]
-    return error_figure(pred_aligned, gt_normalised, result, frame_cameras, vmax)
+    return error_figure(pred_aligned, gt_normalised, result, frame_cameras, vmax, gt_views)
 
 
 def _timed_render(mesh: trimesh.Trimesh | None, cameras: list[Camera]) -> tuple[np.ndarray, float]:
@@ -54,7 +56,7 @@ def _timed_render(mesh: trimesh.Trimesh | None, cameras: list[Camera]) -> tuple[
 
 def score_object(pred_mesh: trimesh.Trimesh | None, gt_mesh: trimesh.Trimesh, novel_cameras: list[Camera], *,
                  num_points: int = 30000, seed: int = 0, icp: dict | None = None, chamfer: dict | None = None,
-                 perceptual: PerceptualMetric | None = None, figure_cameras: list[Camera] | None = None,
+                 perceptual: PerceptualMetric | None = None, figure_views: int = 0,
                  heatmap_vmax: float = 0.05, gt_views: np.ndarray | None = None,
                  rotation_invariant: bool = True) -> ObjectScore:
     """All metrics and images for one object (an empty or missing prediction scores, badly).
@@ -63,8 +65,8 @@ def score_object(pred_mesh: trimesh.Trimesh | None, gt_mesh: trimesh.Trimesh, no
     ``rotation_invariant``.
     Novel views: prediction and GT rendered from ``novel_cameras`` (canonical frame) and
     compared by ``perceptual`` (skipped when None); an empty prediction renders white.
-    ``figure_cameras`` (canonical frame; None: no figure) give the error figure, whose
-    heatmaps saturate at ``heatmap_vmax`` ([-1, 1] frame units). ``gt_views``: the GT
+    ``figure_views``: the error figure from the first that many novel cameras (0: no figure),
+    whose heatmaps saturate at ``heatmap_vmax`` ([-1, 1] frame units). ``gt_views``: the GT
     already rendered by :func:`render_views` for ``novel_cameras``, to render it once when
     scoring several methods on one object. The novel views render in the rendering worker
     while the geometry is computed here (a thread waits on the worker), so most of their time
@@ -92,8 +94,9 @@ def score_object(pred_mesh: trimesh.Trimesh | None, gt_mesh: trimesh.Trimesh, no
         metrics.update(perceptual.compare(pred_views, gt_views))
     metrics["time_perceptual_s"] = time.perf_counter() - tick
     tick = time.perf_counter()
-    if figure_cameras:
-        images["error_figure"] = _figure(pred_mesh, gt_mesh, geometry, figure_cameras, heatmap_vmax)
+    if figure_views:
+        images["error_figure"] = _figure(pred_mesh, gt_mesh, geometry, novel_cameras[:figure_views], heatmap_vmax,
+                                         gt_views[:figure_views])
     metrics["time_figure_s"] = time.perf_counter() - tick
     metrics["time_total_s"] = time.perf_counter() - start
     return ObjectScore(metrics, images, geometry)

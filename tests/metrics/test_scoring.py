@@ -86,9 +86,9 @@ def test_camera_in_frame_sees_the_normalised_mesh_alike(box, novel):
 
 def test_score_against_itself_and_against_another_shape(box, novel, sources):
     perceptual = PerceptualMetric(net="alex")
-    same = score_object(box.copy(), box, novel, perceptual=perceptual, figure_cameras=novel[:2], **FAST)
+    same = score_object(box.copy(), box, novel, perceptual=perceptual, figure_views=2, **FAST)
     sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.35)
-    other = score_object(sphere, box, novel, perceptual=perceptual, figure_cameras=None, **FAST)
+    other = score_object(sphere, box, novel, perceptual=perceptual, figure_views=0, **FAST)
     assert same.metrics["cd"] < 10 and other.metrics["cd"] > 5 * same.metrics["cd"]
     assert same.metrics["stlpips_alex"] < 1e-3 < other.metrics["stlpips_alex"]
     assert same.metrics["psnr"] > other.metrics["psnr"] and same.metrics["empty"] == 0.0
@@ -98,12 +98,15 @@ def test_score_against_itself_and_against_another_shape(box, novel, sources):
     assert same.images["novel_views"].shape == (2 * SIZE, 3 * SIZE, 3)
     title, bar = 14, 10
     assert same.images["error_figure"].shape == (4 * (title + SIZE) + title + bar, 2 * SIZE, 3)
+    gt_row = same.images["error_figure"][2 * title + SIZE:2 * (title + SIZE)]
+    assert np.array_equal(gt_row, np.concatenate(list(render_views(box, novel[:2])), axis=1)), \
+        "the figure's GT row is the GT's novel views"
     assert "error_figure" not in other.images
 
 
 def test_empty_prediction_renders_white_and_scores_badly(box, novel):
     gt_views = render_views(box, novel)
-    score = score_object(None, box, novel, perceptual=None, figure_cameras=novel[:1], gt_views=gt_views, **FAST)
+    score = score_object(None, box, novel, perceptual=None, figure_views=1, gt_views=gt_views, **FAST)
     assert score.metrics["empty"] == 1.0 and np.isfinite(score.metrics["cd"])
     views = score.images["novel_views"]
     assert (views[:SIZE] == 255).all() and np.array_equal(views[SIZE:], np.concatenate(list(gt_views), axis=1))
