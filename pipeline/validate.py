@@ -96,6 +96,7 @@ def validate(cfg: DictConfig) -> None:
     _require(g.reduction in REDUCTIONS, "guidance.reduction", g.reduction, f"must be one of {REDUCTIONS}")
     _require(g.terms in TERMS, "guidance.terms", g.terms, f"must be one of {TERMS}")
     _require(g.fill_enclosure <= 6, "guidance.fill_enclosure", g.fill_enclosure, "counts axis directions: 0 to 6")
+    _require(isinstance(g.fill_closed, bool), "guidance.fill_closed", g.fill_closed, "must be true or false")
     _require(0 <= g.cooldown_start <= 1, "guidance.cooldown_start", g.cooldown_start, "must be in [0, 1]")
     _named(cfg, "guidance.schedule", "guidance.schedules")
     _named(cfg, "guidance.likelihood", "guidance.likelihoods")

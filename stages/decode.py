@@ -5,8 +5,9 @@ For a method that guides with the observations (`Method.uses_likelihood`) and
 (stages/guidance/hidden.py): free space no ray saw, enclosed and at least that many voxels
 from the seen free space and bounded by the sample's own occupancy in at least
 `guidance.fill_enclosure` of the six axis directions, when the rays come from at least
-`guidance.fill_min_views` camera centres. The rays are those the sample was guided by (its key, upstream of
-this one, holds what fixes them).
+`guidance.fill_min_views` camera centres; `guidance.fill_closed` also fills the free space the
+sample seals off completely and no ray saw, at any number of views. The rays are those the sample
+was guided by (its key, upstream of this one, holds what fixes them).
 
 Appearance for the embedded backbone: each vertex takes the colour of the first
 conditioning view that sees it (projection with a depth test against the predicted
@@ -43,15 +44,19 @@ FILL_READS = ("guidance.fill_hidden", "guidance.fill_enclosure", "guidance.fill_
 
 
 def fills_hidden(cfg: DictConfig) -> bool:
-    """Whether this decode fills hidden cavities: a method guided by the observations and
-    guidance.fill_hidden > 0 (baselines never see the rays here either)."""
-    return cfg.guidance.fill_hidden > 0 and instantiate(cfg.method).uses_likelihood
+    """Whether this decode fills hidden cavities or closed voids: a method guided by the
+    observations and guidance.fill_hidden > 0 or guidance.fill_closed (baselines never see the
+    rays here either)."""
+    g = cfg.guidance
+    return (g.fill_hidden > 0 or g.fill_closed) and instantiate(cfg.method).uses_likelihood
 
 
 def stage(cfg: DictConfig) -> Stage:
-    """The declaration: with hidden-cavity filling the key also holds the fill depth."""
+    """The declaration: with filling the key also holds the fill settings (fill_closed only when
+    on, so the entries decoded before it existed keep their keys)."""
     fill = fills_hidden(cfg)
-    reads = BASE_READS + (FILL_READS if fill else ())
+    closed = ("guidance.fill_closed",) if fill and cfg.guidance.fill_closed else ()
+    reads = BASE_READS + (FILL_READS + closed if fill else ())
     writes = ("logits.npy", "pred.glb", "pred.ply") + ((FILL_FILE,) if fill else ())
     return Stage(name="decode", version=3, reads=reads, needs=("sample", "render_observations"), writes=writes,
                  batch="backbone.batch_size",
@@ -129,7 +134,8 @@ def _filled(cfg: DictConfig, spec, views, logits: np.ndarray, out: Path) -> np.n
     are built here, one object at a time (a batch of them at five views is about 400 MB)."""
     rays = likelihood_rays(level_rays(cfg, spec.object_id, views, noise_seed(cfg.seed, spec.object_id)))
     g = cfg.guidance
-    filled, count = fill_hidden(logits, rays, cfg.decode.threshold, g.fill_hidden, g.fill_enclosure, g.fill_min_views)
+    filled, count = fill_hidden(logits, rays, cfg.decode.threshold, g.fill_hidden, g.fill_enclosure, g.fill_min_views,
+                                g.fill_closed)
     (out / FILL_FILE).write_text(json.dumps({"filled_voxels": count}))
     return filled
 

@@ -16,6 +16,7 @@ final_lr: 100.0            # their step size
 fill_hidden: 2.0           # decode: fill enclosed free space no ray saw, at least this many voxels from the seen free space (0 = off; stages/guidance/hidden.py)
 fill_enclosure: 5          # ... bounded by the sample's occupancy in at least this many of the 6 axis directions
 fill_min_views: 3          # ... only when the rays come from at least this many camera centres (visual-hull argument)
+fill_closed: false         # decode: also fill free space the sample seals off completely and no ray saw, at any number of views
 normalize_grad: false      # rescale the gradient to the velocity's norm
 background_rays: true      # sub-voxel likelihood: rays that saw no surface add free space
 free_margin: 1.0           # voxel likelihood: voxels before the surface point not claimed free (0 = the paper's)

@@ -22,6 +22,12 @@ It applies only when the rays come from at least ``min_views`` distinct origins 
 centres): the argument is the visual hull's, which needs views around the object; from one
 view a shelf's compartments, open away from the camera, would read as cavities.
 
+A *closed void* is stricter and needs no views around the object: free space of the sample
+that its own occupancy seals off completely (its free component, seen or not, 6-connected,
+does not reach the grid's boundary) and that no ray saw. Any open compartment reaches the
+boundary through its opening, so only bubbles inside the shape qualify; their walls are
+surface to every metric, and no observation could ever show them.
+
 Filling sets those voxels occupied. It never touches a voxel a ray saw, so it cannot
 contradict an observation. The defaults were chosen on validation objects (docs/guidance.md).
 """
@@ -90,6 +96,16 @@ def hidden_cavities(logits: np.ndarray, seen: np.ndarray, threshold: float, dept
     return enclosed & (distance >= depth) & (enclosing_directions(occupied, seen) >= enclosure)
 
 
+def closed_voids(logits: np.ndarray, seen: np.ndarray, threshold: float) -> np.ndarray:
+    """Bool (R, R, R): the free voxels of ``logits`` whose free component (6-connected) does not
+    reach the grid's boundary, less the seen-free voxels ``seen`` (module docstring)."""
+    if logits.shape != seen.shape:
+        raise ValueError(f"logits {logits.shape} and seen-free mask {seen.shape} differ in shape")
+    free = logits <= threshold
+    labels, _ = ndimage.label(free)
+    return free & ~np.isin(labels, _touches_boundary(labels)) & ~seen
+
+
 def viewpoints(rays: Rays) -> int:
     """How many distinct origins (camera centres) the observed rays start from."""
     origins = [rays.origins] + ([rays.background_origins] if rays.has_background else [])
@@ -97,15 +113,21 @@ def viewpoints(rays: Rays) -> int:
 
 
 def fill_hidden(logits: np.ndarray, rays: Rays, threshold: float, depth: float, enclosure: int,
-                min_views: int) -> tuple[np.ndarray, int]:
+                min_views: int, closed: bool = False) -> tuple[np.ndarray, int]:
     """``logits`` (R, R, R) with its hidden cavities filled (set to threshold + FILL_MARGIN), and
     how many voxels were filled. ``depth`` <= 0, or rays from fewer than ``min_views``
-    origins, return the logits unchanged."""
+    origins, fill no hidden cavity; ``closed`` also fills the closed voids, at any number of views."""
     if not 0 <= enclosure <= 6:
         raise ValueError(f"enclosure counts axis directions: 0 to 6, got {enclosure}")
-    if depth <= 0 or viewpoints(rays) < min_views:
+    cavities_apply = depth > 0 and viewpoints(rays) >= min_views
+    if not (cavities_apply or closed):
         return logits, 0
-    cavities = hidden_cavities(logits, seen_free(rays, logits.shape[0]), threshold, depth, enclosure)
+    seen = seen_free(rays, logits.shape[0])
+    cavities = np.zeros(logits.shape, bool)
+    if cavities_apply:
+        cavities |= hidden_cavities(logits, seen, threshold, depth, enclosure)
+    if closed:
+        cavities |= closed_voids(logits, seen, threshold)
     filled = logits.copy()
     filled[cavities] = np.float32(threshold + FILL_MARGIN)
     return filled, int(cavities.sum())

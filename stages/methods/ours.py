@@ -19,7 +19,7 @@ from stages.methods.prior import Prior
 from stages.observations import RaySet
 
 
-DECODE_GUIDANCE_KEYS = ("fill_hidden", "fill_enclosure", "fill_min_views")
+DECODE_GUIDANCE_KEYS = ("fill_hidden", "fill_enclosure", "fill_min_views", "fill_closed")
 """Guidance settings only the decode stage reads (a sweep over them reuses the samples)."""
 
 

@@ -7,7 +7,8 @@ import itertools
 import numpy as np
 import pytest
 
-from stages.guidance.hidden import (enclosing_directions, fill_hidden, hidden_cavities, seen_free, viewpoints)
+from stages.guidance.hidden import (closed_voids, enclosing_directions, fill_hidden, hidden_cavities, seen_free,
+                                    viewpoints)
 from stages.guidance.likelihoods import Rays
 from tests.conftest import compose_config
 
@@ -64,6 +65,48 @@ def test_one_view_fills_nothing():
     logits, _ = _hollow_box()
     filled, count = fill_hidden(logits, _rays_to_box(AROUND[:1]), 0.0, 2.0, 5, min_views=3)
     assert count == 0 and np.array_equal(filled, logits)
+
+
+def test_one_view_fills_a_closed_void_when_asked_and_nothing_it_saw():
+    logits, interior = _hollow_box()
+    rays = _rays_to_box(AROUND[:1])
+    filled, count = fill_hidden(logits, rays, 0.0, 2.0, 5, min_views=3, closed=True)
+    assert count == interior.sum() and (filled[interior] > 0).all()
+    assert np.array_equal(filled[~interior], logits[~interior])
+    assert fill_hidden(logits, rays, 0.0, 0.0, 5, min_views=3, closed=True)[1] == interior.sum(), "depth 0 keeps it"
+    seen = np.zeros_like(interior)
+    seen[8, 8, 8] = True                    # a voxel of the void some ray crossed (voxelisation slop)
+    assert closed_voids(logits, seen, 0.0).sum() == interior.sum() - 1
+
+
+def test_a_void_open_to_the_boundary_is_not_closed():
+    """A compartment with an opening (a shelf's, a mug's inside) reaches the boundary through it,
+    however the rest of the free space was seen; so does the outside."""
+    logits, interior = _hollow_box()
+    logits[7:9, 7:9, 11:] = -5.0            # a chimney from the void through the top wall
+    assert not closed_voids(logits, np.zeros_like(interior), 0.0).any()
+    assert not closed_voids(np.full((R,) * 3, -5.0, np.float32), np.zeros_like(interior), 0.0).any()
+
+
+def test_closed_voids_match_a_flood_fill_from_the_boundary():
+    rng = np.random.default_rng(0)
+    logits = np.where(rng.random((8, 8, 8)) < 0.55, 5.0, -5.0).astype(np.float32)
+    free = logits <= 0
+    reached = np.zeros_like(free)
+    todo = [p for p in itertools.product(range(8), repeat=3) if free[p] and (min(p) == 0 or max(p) == 7)]
+    for p in todo:
+        reached[p] = True
+    while todo:
+        p = todo.pop()
+        for axis, step in itertools.product(range(3), (1, -1)):
+            q = list(p)
+            q[axis] += step
+            q = tuple(q)
+            if 0 <= q[axis] < 8 and free[q] and not reached[q]:
+                reached[q] = True
+                todo.append(q)
+    expected = free & ~reached
+    assert expected.any() and np.array_equal(closed_voids(logits, np.zeros_like(free), 0.0), expected)
 
 
 def test_depth_zero_is_off_and_a_bad_enclosure_is_refused():
@@ -142,6 +185,9 @@ def test_decode_fills_only_for_guided_methods_and_sweeps_reuse_samples():
         cfg = compose_config([f"method={method}"])
         assert not decode.fills_hidden(cfg) and not set(decode.FILL_READS) & set(stage_of(decode, cfg).reads)
     assert not decode.fills_hidden(compose_config(["guidance.fill_hidden=0"]))
+    closed = compose_config(["guidance.fill_hidden=0", "guidance.fill_closed=true"])
+    assert decode.fills_hidden(closed) and "guidance.fill_closed" in stage_of(decode, closed).reads
+    assert "guidance.fill_closed" not in stage_of(decode, guided).reads, "entries decoded before the key keep theirs"
     for method in ("ours", "tto"):
         reads = stage_of(sample, compose_config([f"method={method}"])).reads
         assert "guidance.lambda_g" in reads and not any(key.startswith("guidance.fill") for key in reads)
