@@ -24,9 +24,11 @@ view a shelf's compartments, open away from the camera, would read as cavities.
 
 A *closed void* is stricter and needs no views around the object: free space of the sample
 that its own occupancy seals off completely (its free component, seen or not, 6-connected,
-does not reach the grid's boundary) and that no ray saw. Any open compartment reaches the
-boundary through its opening, so only bubbles inside the shape qualify; their walls are
-surface to every metric, and no observation could ever show them.
+does not reach the grid's boundary) and that no ray saw. A compartment the sample leaves open
+reaches the boundary through its opening, so only bubbles of the sample qualify. Off by
+default: on validation objects the bubbles a prior seals at one or two views are mostly true
+pockets (a shelf's, a mug's) whose openings no ray looked at, and filling them removes true
+surface (docs/guidance.md).
 
 Filling sets those voxels occupied. It never touches a voxel a ray saw, so it cannot
 contradict an observation. The defaults were chosen on validation objects (docs/guidance.md).
