@@ -56,7 +56,7 @@ def stage(cfg: DictConfig) -> Stage:
     on, so the entries decoded before it existed keep their keys)."""
     fill = fills_hidden(cfg)
     closed = ("guidance.fill_closed",) if fill and cfg.guidance.fill_closed else ()
-    reads = BASE_READS + (FILL_READS + closed if fill else ())
+    reads = BASE_READS + (FILL_READS if fill else ()) + closed
     writes = ("logits.npy", "pred.glb", "pred.ply") + ((FILL_FILE,) if fill else ())
     return Stage(name="decode", version=3, reads=reads, needs=("sample", "render_observations"), writes=writes,
                  batch="backbone.batch_size",

@@ -56,10 +56,11 @@ def seen_free(rays: Rays, resolution: int) -> np.ndarray:
     return (crossed > 0).reshape((resolution,) * 3).numpy()
 
 
-def _touches_boundary(labels: np.ndarray) -> np.ndarray:
-    """The component labels present on the grid's six faces."""
+def _off_boundary(mask: np.ndarray) -> np.ndarray:
+    """The voxels of ``mask`` whose 6-connected component does not reach the grid's six faces."""
+    labels, _ = ndimage.label(mask)
     faces = [labels[0], labels[-1], labels[:, 0], labels[:, -1], labels[:, :, 0], labels[:, :, -1]]
-    return np.unique(np.concatenate([f.ravel() for f in faces]))
+    return mask & ~np.isin(labels, np.unique(np.concatenate([f.ravel() for f in faces])))
 
 
 def _bounded_along(occupied: np.ndarray, seen: np.ndarray, axis: int, reverse: bool) -> np.ndarray:
@@ -89,9 +90,7 @@ def hidden_cavities(logits: np.ndarray, seen: np.ndarray, threshold: float, dept
     if logits.shape != seen.shape:
         raise ValueError(f"logits {logits.shape} and seen-free mask {seen.shape} differ in shape")
     occupied = logits > threshold
-    unseen_free = ~occupied & ~seen
-    labels, _ = ndimage.label(unseen_free)
-    enclosed = unseen_free & ~np.isin(labels, _touches_boundary(labels))
+    enclosed = _off_boundary(~occupied & ~seen)
     if not enclosed.any():
         return enclosed
     distance = ndimage.distance_transform_edt(~seen) if seen.any() else np.full(seen.shape, np.inf)
@@ -103,9 +102,7 @@ def closed_voids(logits: np.ndarray, seen: np.ndarray, threshold: float) -> np.n
     reach the grid's boundary, less the seen-free voxels ``seen`` (module docstring)."""
     if logits.shape != seen.shape:
         raise ValueError(f"logits {logits.shape} and seen-free mask {seen.shape} differ in shape")
-    free = logits <= threshold
-    labels, _ = ndimage.label(free)
-    return free & ~np.isin(labels, _touches_boundary(labels)) & ~seen
+    return _off_boundary(logits <= threshold) & ~seen
 
 
 def viewpoints(rays: Rays) -> int:
