@@ -304,12 +304,20 @@ class Cache:
         finally:
             _remove_path(tmp)
 
+    def _derived_dir(self, kind: str, digest: str) -> Path:
+        return self.root / f"_{kind}" / digest[:SHORT_KEY_LEN]
+
+    def find_derived(self, kind: str, digest: str) -> Path | None:
+        """The published derived folder of ``kind`` and ``digest``, or None if it was never built."""
+        folder = self._derived_dir(kind, digest)
+        return folder if (folder / MANIFEST).is_file() else None
+
     def derived(self, kind: str, digest: str, build: Callable[[Path], None]) -> Path:
         """A folder derived from complete entries (e.g. a run's figure pages, digest of what they
         show), built once by ``build(temporary folder)`` and published by an atomic rename as
         ``_<kind>/<digest16>``; later calls return it without building. A folder without its
         manifest (files removed by hand) is rebuilt; a concurrent build publishing first wins."""
-        final = self.root / f"_{kind}" / digest[:SHORT_KEY_LEN]
+        final = self._derived_dir(kind, digest)
         if (final / MANIFEST).is_file():
             return final
         final.parent.mkdir(parents=True, exist_ok=True)

@@ -7,18 +7,22 @@ from typing import Any, Callable
 
 from omegaconf import DictConfig
 
+from pipeline.checkpoints import Checkpoints
+
 
 @dataclass
 class Context:
     """The config a node computes under, a progress switch, and resources shared by all nodes.
 
     `resource(name, build)` returns the object built once per name and process: nodes of one
-    run (and runs of one process) share a loaded backbone.
+    run (and runs of one process) share a loaded backbone. `checkpoints` is the computing
+    node's store of partial results (`pipeline.checkpoints`; None outside an executor).
     """
 
     cfg: DictConfig
     progress: bool = True
     resources: dict[str, Any] = field(default_factory=dict)
+    checkpoints: Checkpoints | None = None
 
     def resource(self, name: str, build: Callable[[], Any]) -> Any:
         """The shared object called ``name``, built by ``build`` on first use."""
@@ -26,9 +30,10 @@ class Context:
             self.resources[name] = build()
         return self.resources[name]
 
-    def with_cfg(self, cfg: DictConfig) -> "Context":
-        """The same resources under another config (a node that replaces some values)."""
-        return replace(self, cfg=cfg)
+    def for_node(self, cfg: DictConfig, checkpoints: Checkpoints) -> "Context":
+        """The same resources under a node's config (which may replace some values), with that
+        node's checkpoint store."""
+        return replace(self, cfg=cfg, checkpoints=checkpoints)
 
     @property
     def backbone(self):

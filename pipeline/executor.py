@@ -19,6 +19,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from tqdm import tqdm
 
 from pipeline.cache import Cache, StageKey, stage_key
+from pipeline.checkpoints import Checkpoints
 from pipeline.context import Context
 from pipeline.stage import Stage
 
@@ -161,7 +162,7 @@ class Executor:
         todo = [(i, o) for i, o in enumerate(objects) if o.entry in missing]
         run.computed = len(todo)
         size = max(1, int(OmegaConf.select(run.cfg, stage.batch))) if stage.batch else 1
-        ctx = self.ctx.with_cfg(run.cfg)
+        ctx = self.ctx.for_node(run.cfg, Checkpoints(self.cache, run.key))
         began = time.perf_counter()
         with tqdm(total=len(objects), initial=len(objects) - len(todo), desc=run.node.name, disable=not show,
                   unit="object", dynamic_ncols=True) as bar:

@@ -48,6 +48,16 @@ def _needs_rays(method, counted) -> bool:
     return method.uses_rays and not (method.uses_likelihood and counted is not None)
 
 
+def _trajectory(method, ctx, objects: list) -> dict:
+    """The batch's trajectory checkpoints for a guided method (``sampler.checkpoints`` > 0):
+    runs that share the first steps of a trajectory compute them once (stages/methods/resume.py)."""
+    if not method.resumable or ctx.checkpoints is None or not ctx.cfg.sampler.checkpoints:
+        return {}
+    from stages.methods.resume import TrajectoryStore
+
+    return {"trajectory": TrajectoryStore(ctx.checkpoints, [spec.entry for spec in objects])}
+
+
 def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
     """Sample the batch; a non-finite latent is an error (nothing of the batch is cached)."""
     cfg, backbone = ctx.cfg, ctx.backbone
@@ -55,7 +65,7 @@ def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
     counted = upstream.get("observations", [None] * len(objects))
     inputs = [object_inputs(cfg, spec.object_id, views, backbone, method.num_views(cfg), _needs_rays(method, obs), obs)
               for spec, views, obs in zip(objects, upstream["render_observations"], counted)]
-    latents, traces = method.sample(backbone, inputs, cfg, ctx.progress)
+    latents, traces = method.sample(backbone, inputs, cfg, ctx.progress, **_trajectory(method, ctx, objects))
     latents = latents.numpy()
     bad = [spec.object_id for spec, z in zip(objects, latents) if not np.isfinite(z).all()]
     if bad:

@@ -65,11 +65,13 @@ def tracked_runs(store, experiment: str):
 
 @pytest.fixture(scope="session")
 def table2_store(tmp_path_factory):
-    """A debug Table 2 sweep (1 object, 2 / 4 steps), run once per test session; its store folder."""
+    """A debug Table 2 sweep (1 object, 2 / 4 steps), run once per test session; its store folder
+    (its console output in ``sweep.log`` there)."""
     store = tmp_path_factory.mktemp("table2")
     proc = run_pipeline(["+ablation=table2", "debug=default", "dataset.num_objects=1", "table2.short_steps=2",
                          "table2.long_steps=4", "-m"], store)
     assert proc.returncode == 0, proc.stderr[-3000:]
+    (store / "sweep.log").write_text(proc.stdout + proc.stderr)
     return store
 
 

@@ -100,7 +100,8 @@ def test_unknown_group_option_fails():
                                           ("guidance.fill_hidden=-1", "guidance.fill_hidden"),
                                           ("guidance.fill_enclosure=7", "guidance.fill_enclosure"),
                                           ("guidance.fill_min_views=0", "guidance.fill_min_views"),
-                                          ("backbone.energy_chunk=-2", "backbone.energy_chunk")])
+                                          ("backbone.energy_chunk=-2", "backbone.energy_chunk"),
+                                          ("sampler.checkpoints=-1", "sampler.checkpoints")])
 def test_bad_values_fail_naming_the_key(override, key):
     cfg = compose_config([override])
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):

@@ -75,6 +75,10 @@ def test_table2_sweep_and_report(table2_store):
     logged = children.dropna(axis=1, how="all").columns
     assert "metrics.cd" in logged and not any(c.startswith("metrics.prior_") or c.endswith("_prior") for c in logged), \
         "Table 2's rows compute no prior branch"
+    # at 4 steps the cooldown (from t = 0.7) weighs every step as row 4 does: row 5 takes row 4's loop
+    assert "ours: 1 objects resume at step 4 of 4" in (store / "sweep.log").read_text()
+    rows = children.set_index("params.ablation_row")
+    assert rows.loc["5_cooldown", "metrics.cd"] == rows.loc["4_steps200", "metrics.cd"]
     report = run_pipeline(["table=table2"], store, module="pipeline.report")
     assert report.returncode == 0, report.stderr[-3000:]
     md = (store / "tables" / "table2.md").read_text()

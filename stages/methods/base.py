@@ -17,7 +17,7 @@ from omegaconf import DictConfig
 
 from stages.backbones.base import Backbone, ViewBatch, time_grid
 from stages.inputs import ObjectInputs
-from stages.methods.sampler import VelocityFn, euler_sample
+from stages.methods.sampler import StepHook, VelocityFn, euler_sample
 from stages.rendering.views import pointmap_from_depth
 
 RAY_FILE_READS = ("observations.source", "observations.content_sha256")
@@ -29,13 +29,15 @@ class Method(ABC):
     Class attributes: ``multiview`` (conditions on every view of the level, else view 0 only),
     ``uses_rays`` (reads the observed rays, so it depends on the level and on user files),
     ``uses_likelihood`` (scores them with the guidance likelihood: the sampling stage then
-    needs the observations stage's counts).
+    needs the observations stage's counts), ``resumable`` (its ``sample`` takes a
+    ``trajectory`` store and resumes shared first steps from it, stages.methods.resume).
     """
 
     name: str
     multiview: ClassVar[bool] = False
     uses_rays: ClassVar[bool] = False
     uses_likelihood: ClassVar[bool] = False
+    resumable: ClassVar[bool] = False
 
     def reads(self, cfg: DictConfig) -> tuple[str, ...]:
         """Config keys, beyond the sampling stage's own, that change this method's samples."""
@@ -98,8 +100,10 @@ def initial_noise(backbone: Backbone, objects: list[ObjectInputs]) -> torch.Tens
 
 
 def integrate(velocity: VelocityFn, x: torch.Tensor, steps: int, rescale_t: float, progress: bool, desc: str,
-              start_index: int = 0) -> torch.Tensor:
-    """Euler from grid[start_index] to t = 1 on SAM 3D's rescaled grid of ``steps`` steps."""
+              start_index: int = 0, after_step: StepHook | None = None) -> torch.Tensor:
+    """Euler from grid[start_index] to t = 1 on SAM 3D's rescaled grid of ``steps`` steps
+    (``after_step(i, x)``: see :func:`euler_sample`)."""
     with torch.no_grad():
-        out = euler_sample(velocity, {"shape": x}, time_grid(steps, rescale_t), start_index, progress, desc=desc)
+        out = euler_sample(velocity, {"shape": x}, time_grid(steps, rescale_t), start_index, progress, desc=desc,
+                           after_step=after_step)
     return out["shape"].detach().cpu()

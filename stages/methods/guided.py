@@ -50,6 +50,10 @@ class GuidanceSettings:
         if self.inner_steps < 1 or (self.inner_steps > 1 and self.through_network):
             raise ValueError(f"inner_steps={self.inner_steps}: must be >= 1, and 1 with through_network")
 
+    def weight(self, t: float) -> float:
+        """The guidance weight of the step at time t: lambda_g * schedule(t)."""
+        return self.lambda_g * self.schedule(t)
+
 
 @dataclass
 class GuidanceTrace:
@@ -135,7 +139,7 @@ def guided_velocity(base: VelocityFn, energy_fn: EnergyFn, settings: GuidanceSet
     """Wrap ``base`` so every call returns the guided velocity (works under outer no_grad)."""
 
     def velocity(x: Latent, t: torch.Tensor, step: int) -> Latent:
-        weight = settings.lambda_g * settings.schedule(float(t))
+        weight = settings.weight(float(t))
         with torch.enable_grad():
             xs = x["shape"].detach().requires_grad_(True)
             if settings.through_network:

@@ -7,8 +7,9 @@ from typing import ClassVar
 import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig
+from tqdm import tqdm
 
-from stages.backbones.base import Backbone
+from stages.backbones.base import Backbone, time_grid
 from stages.guidance.likelihoods import Rays
 from stages.guidance.ray_likelihood import BatchedRayObservations
 from stages.inputs import ObjectInputs
@@ -16,6 +17,7 @@ from stages.methods.base import initial_noise, integrate
 from stages.methods.guided import EnergyFn, GuidanceSettings, GuidanceTrace, guided_velocity, project, ray_energy
 from stages.methods.mv_sam3d import MVSAM3D
 from stages.methods.prior import Prior
+from stages.methods.resume import TrajectoryCheckpoints, TrajectoryStore, milestones
 from stages.observations import RaySet
 
 
@@ -75,22 +77,41 @@ class Guided:
 
     uses_rays: ClassVar[bool] = True
     uses_likelihood: ClassVar[bool] = True
+    resumable: ClassVar[bool] = True
 
     def reads(self, cfg: DictConfig) -> tuple[str, ...]:
         """The unguided method's reads and every guidance setting of the sample."""
         return (*super().reads(cfg), *guidance_reads(cfg))
 
     def sample(self, backbone: Backbone, objects: list[ObjectInputs], cfg: DictConfig,
-               progress: bool = True) -> tuple[torch.Tensor, list[dict]]:
+               progress: bool = True, trajectory: TrajectoryStore | None = None) -> tuple[torch.Tensor, list[dict]]:
         """Integrate the guided velocity from the objects' noise, then the final projection
-        steps (guidance.final_steps); one guidance trace per object."""
+        steps (guidance.final_steps); one guidance trace per object. With ``trajectory``, the
+        states at ``sampler.checkpoints`` milestones are saved there, and the integration
+        resumes from the latest one a run with the same first steps saved (stages.methods.resume)."""
         s, g, trace = cfg.sampler, cfg.guidance, GuidanceTrace()
         energy = energy_of(backbone, objects, cfg)
-        velocity = guided_velocity(self.velocity(backbone, objects, cfg), energy, guidance_settings(g), trace)
-        latents = integrate(velocity, initial_noise(backbone, objects), s.steps, s.rescale_t, progress, self.name)
+        settings = guidance_settings(g)
+        velocity = guided_velocity(self.velocity(backbone, objects, cfg), energy, settings, trace)
+        start, x, after_step = 0, initial_noise(backbone, objects), None
+        if trajectory is not None:
+            weights = [settings.weight(float(t)) for t in time_grid(s.steps, s.rescale_t)[:-1]]
+            checkpoints = TrajectoryCheckpoints(trajectory, weights, milestones(s.steps, s.checkpoints))
+            resumed, after_step = checkpoints.resume(trace, x), checkpoints.saver(trace)
+            if resumed is not None:
+                start, x = resumed[0], resumed[1].to(backbone.device)
+                _report_resume(self.name, len(objects), start, s.steps)
+        latents = x.cpu() if start == s.steps else integrate(velocity, x, s.steps, s.rescale_t, progress, self.name,
+                                                              start, after_step)
         if g.final_steps:
             latents = project(latents.to(backbone.device), energy, g.final_steps, g.final_lr).cpu()
         return latents, [trace.per_sample(b) for b in range(len(objects))]
+
+
+def _report_resume(method: str, count: int, start: int, steps: int) -> None:
+    """Say on the console that a batch skipped the steps another run had taken."""
+    tqdm.write(f"{method}: {count} objects resume at step {start} of {steps} from a run that took the same "
+               f"first {start} steps (stages/methods/resume.py)")
 
 
 @dataclass
@@ -115,3 +136,4 @@ class OursMV(Guided, MVSAM3D):
     """
 
     name: str = "ours_mv"
+    resumable: ClassVar[bool] = False  # the fusion's view weights are set by the first step's attention

@@ -15,9 +15,13 @@ from stages.backbones.base import Latent
 VelocityFn = Callable[[Latent, torch.Tensor, int], Latent]
 
 
+StepHook = Callable[[int, Latent], None]
+
+
 def euler_sample(velocity_fn: VelocityFn, x: Latent, grid: torch.Tensor, start_index: int = 0,
-                 progress: bool = True, desc: str = "sampling") -> Latent:
-    """Integrate dx/dt = v from grid[start_index] to grid[-1] (t = 1, data)."""
+                 progress: bool = True, desc: str = "sampling", after_step: StepHook | None = None) -> Latent:
+    """Integrate dx/dt = v from grid[start_index] to grid[-1] (t = 1, data); ``after_step(i, x)``
+    sees the state at grid index i after each step (a trajectory's checkpoints)."""
     if not 0 <= start_index < len(grid) - 1:
         raise ValueError(f"start_index {start_index} outside the {len(grid) - 1}-step grid")
     steps = range(start_index, len(grid) - 1)
@@ -25,6 +29,8 @@ def euler_sample(velocity_fn: VelocityFn, x: Latent, grid: torch.Tensor, start_i
         t, t_next = grid[i], grid[i + 1]
         v = velocity_fn(x, t.reshape(1), i)
         x = {k: x[k] + (t_next - t) * v[k] for k in x}
+        if after_step is not None:
+            after_step(i + 1, x)
     return x
 
 

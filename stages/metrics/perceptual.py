@@ -5,7 +5,9 @@ use; offline that fails. LPIPS is therefore built only when torchvision's weight
 already in the torch hub cache, and never triggers a download. ST-LPIPS
 (``stlpips-pytorch``, shift-tolerant LPIPS) ships all its weights in its wheel and always
 works: it is a different metric, comparable between our own runs but not with published
-LPIPS numbers. Networks are built once per process and reused.
+LPIPS numbers. Networks are built once per process and reused; ST-LPIPS AlexNet's first
+convolution and blur subsampling run as one stride-2 convolution (:mod:`stages.metrics.blur_fold`,
+the same values to float rounding).
 """
 from __future__ import annotations
 
@@ -14,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+from stages.metrics.blur_fold import fold_blur_subsampling
 
 PSNR_CAP_DB = 100.0
 """PSNR of identical images (infinite) is reported as this finite value."""
@@ -69,6 +73,7 @@ def _build(kind: str, net: str, device: str) -> torch.nn.Module:
             from stlpips_pytorch import stlpips
 
             model = stlpips.LPIPS(net=net, variant="shift_tolerant", verbose=False)
+            fold_blur_subsampling(model.net)
         _NETWORKS[key] = model.eval().requires_grad_(False).to(device, memory_format=torch.channels_last)
     return _NETWORKS[key]
 

@@ -56,8 +56,9 @@ def test_different_images_score_worse(metric):
 
 
 def test_channels_last_networks_give_the_plain_layout_value(empty_hub):
-    """The metric runs its network channels-last for speed; the value is the one the
-    package's own contiguous network gives, view by view."""
+    """The metric runs its network channels-last and its first layer folded
+    (stages.metrics.blur_fold) for speed; the value is the one the package's own contiguous,
+    unfolded network gives, view by view."""
     from stlpips_pytorch import stlpips
 
     pred, gt = images(2, count=3), images(3, count=3)
