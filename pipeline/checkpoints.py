@@ -12,12 +12,11 @@ from paths or time. Checkpoints are published atomically as the cache's derived 
 """
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
-from pipeline.cache import Cache, StageKey, canonical_json
+from pipeline.cache import Cache, StageKey
 
 KIND = "checkpoints"
 
@@ -30,12 +29,12 @@ class Checkpoints:
         self.cache, self.key = cache, key
 
     def digest(self, entry: str, independent: Iterable[str], depends_on: Mapping[str, Any]) -> str:
-        """sha256 of the node's key payload for object folder ``entry``, with the reads in
-        ``independent`` removed and ``depends_on`` added (a partial result's own identity)."""
+        """The key (sha256, as :class:`StageKey` hashes) of the node's payload for object folder
+        ``entry``, with the reads in ``independent`` removed and ``depends_on`` added (a partial
+        result's own identity)."""
         dropped = set(independent)
         params = {name: value for name, value in self.key.payload["params"].items() if name not in dropped}
-        payload = {**self.key.payload, "params": params, "entry": entry, "partial": dict(depends_on)}
-        return hashlib.sha256(canonical_json(payload).encode("utf-8")).hexdigest()
+        return str(StageKey({**self.key.payload, "params": params, "entry": entry, "partial": dict(depends_on)}))
 
     def find(self, digest: str) -> Path | None:
         """The published checkpoint folder of ``digest``, or None."""
