@@ -9,7 +9,7 @@ from pipeline.cache import Cache, stage_key
 from pipeline.checkpoints import Checkpoints
 from stages import sample as sample_stage
 from stages.backbones.base import time_grid
-from stages.methods.resume import TrajectoryStore, milestones
+from stages.methods.resume import TrajectoryCheckpoints, TrajectoryStore, milestones
 from tests.conftest import compose_config, observed_inputs
 
 STEPS = 10
@@ -81,6 +81,34 @@ def test_a_different_weight_from_the_start_shares_nothing(scene, tmp_path, capsy
     _sample(scene, ["guidance.schedule=constant", "guidance.lambda_g=1000"], store)
     _sample(scene, ["guidance.schedule=constant", "guidance.lambda_f=2"], store)
     assert "resume" not in capsys.readouterr().out
+
+
+class _Interrupted(Exception):
+    """Stands for a user's Ctrl-C or a killed job in the middle of a trajectory."""
+
+
+def test_an_interrupted_run_resumes_from_its_last_milestone(scene, tmp_path, capsys, monkeypatch):
+    store = Cache(tmp_path / "cache")
+    saver = TrajectoryCheckpoints.saver
+
+    def stopping_saver(self, trace):
+        save = saver(self, trace)
+
+        def save_then_stop(step, x):
+            save(step, x)
+            if step == 6:
+                raise _Interrupted
+
+        return save_then_stop
+
+    monkeypatch.setattr(TrajectoryCheckpoints, "saver", stopping_saver)
+    with pytest.raises(_Interrupted):
+        _sample(scene, ["guidance.schedule=constant"], store)
+    monkeypatch.setattr(TrajectoryCheckpoints, "saver", saver)
+    resumed, traces = _sample(scene, ["guidance.schedule=constant"], store)
+    assert f"resume at step 6 of {STEPS}" in capsys.readouterr().out
+    fresh, fresh_traces = _sample(scene, ["guidance.schedule=constant"], None)
+    assert torch.equal(resumed, fresh) and traces == fresh_traces
 
 
 def test_an_unreadable_checkpoint_is_passed_over(scene, tmp_path):
