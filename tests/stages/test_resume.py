@@ -44,6 +44,12 @@ def _first_cooled_step(start: float) -> int:
     return int((time_grid(STEPS, 3.0) > start).nonzero()[0])
 
 
+def _assert_equals_a_run_from_the_noise(scene, overrides: list[str], latents, traces) -> None:
+    fresh, fresh_traces = _sample(scene, overrides, None)
+    assert torch.equal(latents, fresh)
+    assert traces == fresh_traces
+
+
 def test_milestones_every_tenth_and_the_end():
     assert milestones(200, 10) == list(range(20, 201, 20))
     assert milestones(4, 10) == [1, 2, 3, 4]
@@ -61,9 +67,7 @@ def test_cooldown_resumes_from_the_constant_run_and_equals_its_own_run(scene, tm
     assert "resume" not in capsys.readouterr().out
     resumed, resumed_traces = _sample(scene, cooled, store)
     assert f"resume at step {first_cooled} of {STEPS}" in capsys.readouterr().out
-    fresh, fresh_traces = _sample(scene, cooled, None)
-    assert torch.equal(resumed, fresh)
-    assert resumed_traces == fresh_traces
+    _assert_equals_a_run_from_the_noise(scene, cooled, resumed, resumed_traces)
 
 
 def test_final_projection_sweep_reuses_the_whole_loop(scene, tmp_path, capsys):
@@ -71,8 +75,7 @@ def test_final_projection_sweep_reuses_the_whole_loop(scene, tmp_path, capsys):
     _sample(scene, ["guidance.final_steps=0"], store)
     resumed, traces = _sample(scene, ["guidance.final_steps=3"], store)
     assert f"resume at step {STEPS} of {STEPS}" in capsys.readouterr().out
-    fresh, fresh_traces = _sample(scene, ["guidance.final_steps=3"], None)
-    assert torch.equal(resumed, fresh) and traces == fresh_traces
+    _assert_equals_a_run_from_the_noise(scene, ["guidance.final_steps=3"], resumed, traces)
 
 
 def test_a_different_weight_from_the_start_shares_nothing(scene, tmp_path, capsys):
@@ -104,11 +107,10 @@ def test_an_interrupted_run_resumes_from_its_last_milestone(scene, tmp_path, cap
     monkeypatch.setattr(TrajectoryCheckpoints, "saver", stopping_saver)
     with pytest.raises(_Interrupted):
         _sample(scene, ["guidance.schedule=constant"], store)
-    monkeypatch.setattr(TrajectoryCheckpoints, "saver", saver)
+    monkeypatch.undo()
     resumed, traces = _sample(scene, ["guidance.schedule=constant"], store)
     assert f"resume at step 6 of {STEPS}" in capsys.readouterr().out
-    fresh, fresh_traces = _sample(scene, ["guidance.schedule=constant"], None)
-    assert torch.equal(resumed, fresh) and traces == fresh_traces
+    _assert_equals_a_run_from_the_noise(scene, ["guidance.schedule=constant"], resumed, traces)
 
 
 def test_an_unreadable_checkpoint_is_passed_over(scene, tmp_path):
