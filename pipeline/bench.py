@@ -7,7 +7,8 @@ energy_one_pass_s (the energy alone on fixed logits: in chunks of ``backbone.ene
 objects as the guided step computes it, and in one pass over the batch), energy_share (the
 chunked energy over the guided step at the largest batch) and energy_share_one_pass, energy_chunk,
 batching_gain and batching_bound, rays.{build_s, per_s}, score.per_object_s with a breakdown,
-score.{perceptual_gflop, perceptual_floor_s} (the perceptual networks' GFLOP per object and the
+score.{kept_reference_per_object_s, kept_reference_perceptual_s} (the same with the GT's perceptual
+features kept, as a sweep's later rows score), score.{perceptual_gflop, perceptual_floor_s} (the perceptual networks' GFLOP per object and the
 seconds they need at least at the matmul rate), methods.<name>.per_object_s, peak_rss_mb, the
 machine it ran on, and bfloat16.{unguided_s, guided_s, speedup_unguided, speedup_guided} at the
 largest batch (the same step under bfloat16 autocast, only where the device computes bfloat16
@@ -20,6 +21,7 @@ gain included) survive a host whose speed drifts between minutes.
 """
 from __future__ import annotations
 
+import math
 import os
 import platform
 import resource
@@ -50,6 +52,7 @@ from stages.methods.base import view_batch
 from stages.methods.guided import GuidanceTrace, guided_velocity, ray_energy
 from stages.methods.multiview import single_view
 from stages.methods.ours import guidance_settings, likelihood_of, likelihood_rays, observe
+from stages.metrics.perceptual import PerceptualMetric, ReferenceFeatures
 from stages.metrics.scoring import score_object
 
 
@@ -218,9 +221,11 @@ def ray_build(experiment: Experiment, inputs) -> dict:
 
 def score_cost(experiment: Experiment, inputs, peak_gflop_per_s: float) -> dict:
     """Scoring time per object (prior samples of the first objects), with its breakdown; the GT's
-    novel views come from the novel-views stage, as in the pipeline. Also the perceptual
-    networks' GFLOP for one object's view pairs and the seconds they take at least at the
-    machine's matmul rate: the floor under the perceptual part of scoring."""
+    novel views come from the novel-views stage, as in the pipeline. Also the same scoring with
+    the GT's perceptual features kept (what a sweep's later rows pay, measured on a store of
+    its own holding one object at a time), and the perceptual networks' GFLOP for one object's
+    view pairs and the seconds they take at least at the machine's matmul rate: the floor under
+    the perceptual part of scoring."""
     cfg, bb = experiment.cfg, experiment.context.backbone
     prior = instantiate(method_config(cfg.summary.baseline))
     latents, _ = prior.sample(bb, inputs, OmegaConf.merge(cfg, {"sampler": {"steps": 10}}), False)
@@ -228,21 +233,40 @@ def score_cost(experiment: Experiment, inputs, peak_gflop_per_s: float) -> dict:
         logits = bb.decode_logits(latents).numpy()
     perceptual = perceptual_metric(experiment.context)
     parts: dict[str, list[float]] = {}
-    totals = []
+    totals, kept_totals, kept_perceptual = [], [], []
     ex = experiment.executor
     for i, lg in enumerate(logits):
         views, novel = ex.artifact(RENDER, i), ex.artifact(NOVEL, i)
+        mesh, gt_mesh = logits_to_mesh(lg), load_mesh(views.gt_path)
+
+        def score(metric: PerceptualMetric):
+            return score_object(mesh, gt_mesh, novel.cameras, num_points=cfg.score.num_points,
+                                icp=OmegaConf.to_container(cfg.score.icp), chamfer=OmegaConf.to_container(cfg.score.chamfer),
+                                perceptual=metric, figure_views=0, gt_views=novel.gt_views)
+
         start = time.perf_counter()
-        res = score_object(logits_to_mesh(lg), load_mesh(views.gt_path), novel.cameras, num_points=cfg.score.num_points,
-                           icp=OmegaConf.to_container(cfg.score.icp), chamfer=OmegaConf.to_container(cfg.score.chamfer),
-                           perceptual=perceptual, figure_views=0, gt_views=novel.gt_views)
+        res = score(perceptual)
         totals.append(time.perf_counter() - start)
         for k, v in res.metrics.items():
             if k.startswith("time_"):
                 parts.setdefault(k[5:], []).append(v)
+        references = ReferenceFeatures()
+
+        def run_metric() -> PerceptualMetric:
+            return PerceptualMetric(net=perceptual.net, fallback_net=perceptual.fallback_net, device=perceptual.device,
+                                    reference_mb=math.inf, references=references)
+
+        for _ in range(2):  # a first run notes the views, a second keeps their features
+            run_metric().compare(novel.gt_views, novel.gt_views)
+        start = time.perf_counter()
+        kept_perceptual.append(score(run_metric()).metrics["time_perceptual_s"])
+        kept_totals.append(time.perf_counter() - start)
     gt_views = ex.artifact(NOVEL, 0).gt_views  # the networks' work does not depend on what the images show
-    perceptual_gflop = _gflop(lambda: perceptual.compare(gt_views, gt_views))
+    plain = PerceptualMetric(net=perceptual.net, fallback_net=perceptual.fallback_net, device=perceptual.device)
+    perceptual_gflop = _gflop(lambda: plain.compare(gt_views, gt_views))
     return {"per_object_s": statistics.mean(totals), "breakdown": {k: statistics.mean(v) for k, v in parts.items()},
+            "kept_reference_per_object_s": statistics.mean(kept_totals),
+            "kept_reference_perceptual_s": statistics.mean(kept_perceptual),
             "perceptual": perceptual.describe(), "perceptual_gflop": perceptual_gflop,
             "perceptual_floor_s": perceptual_gflop / peak_gflop_per_s}
 
@@ -340,7 +364,9 @@ def to_markdown(result: dict) -> str:
               f"in one pass over the batch: {result['energy_share_one_pass']:.3f})",
               f"ray build (5 views 256x256, {result['rays']['rays']} rays): {result['rays']['build_s']:.3f} s",
               f"score per object: {result['score']['per_object_s']:.2f} s "
-              f"({', '.join(f'{k} {v:.2f}' for k, v in result['score']['breakdown'].items())})",
+              f"({', '.join(f'{k} {v:.2f}' for k, v in result['score']['breakdown'].items())}); "
+              f"{result['score']['kept_reference_per_object_s']:.2f} s with the GT's perceptual features kept, as in a "
+              f"sweep's later rows (perceptual_s {result['score']['kept_reference_perceptual_s']:.2f})",
               f"perceptual networks per object: {result['score']['perceptual_gflop']:.0f} GFLOP, at least "
               f"{result['score']['perceptual_floor_s']:.2f} s at the matmul rate below",
               f"per-object batch-30 vs batch-1 step time: {result['batching_gain']:.3f} (best possible at the "

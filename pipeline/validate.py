@@ -21,7 +21,7 @@ MIN_INTEGERS = (("sampler.steps", 1), ("backbone.batch_size", 1), ("score.num_po
                 ("guidance.fill_enclosure", 0), ("guidance.fill_min_views", 1),
                 ("backbone.energy_chunk", 0), ("sampler.checkpoints", 0))
 NON_NEGATIVE = ("guidance.lambda_g", "guidance.lambda_f", "guidance.lambda_v", "sampler.cfg_strength",
-                "render.depth_noise", "guidance.posterior_max", "guidance.fill_hidden")
+                "render.depth_noise", "guidance.posterior_max", "guidance.fill_hidden", "perceptual_reference_mb")
 
 
 class ConfigError(ValueError):

@@ -44,11 +44,14 @@ def voxel_iou(logits: np.ndarray, gt_mesh: trimesh.Trimesh, threshold: float) ->
 
 
 def perceptual_metric(ctx):
-    """The configured perceptual metric, built once per process."""
+    """The configured perceptual metric, built once per context; it keeps the ground truth's
+    features for views scored again in the process within ``perceptual_reference_mb`` (memory,
+    not results: the key is not among the stage's reads)."""
     from stages.metrics.perceptual import PerceptualMetric
 
-    p = ctx.cfg.score.perceptual
-    return ctx.resource(f"perceptual:{p.net}/{p.fallback_net}", lambda: PerceptualMetric(net=p.net, fallback_net=p.fallback_net))
+    p, budget = ctx.cfg.score.perceptual, ctx.cfg.perceptual_reference_mb
+    return ctx.resource(f"perceptual:{p.net}/{p.fallback_net}/{budget}",
+                        lambda: PerceptualMetric(net=p.net, fallback_net=p.fallback_net, reference_mb=budget))
 
 
 def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:

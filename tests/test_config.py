@@ -101,7 +101,8 @@ def test_unknown_group_option_fails():
                                           ("guidance.fill_enclosure=7", "guidance.fill_enclosure"),
                                           ("guidance.fill_min_views=0", "guidance.fill_min_views"),
                                           ("backbone.energy_chunk=-2", "backbone.energy_chunk"),
-                                          ("sampler.checkpoints=-1", "sampler.checkpoints")])
+                                          ("sampler.checkpoints=-1", "sampler.checkpoints"),
+                                          ("perceptual_reference_mb=-1", "perceptual_reference_mb")])
 def test_bad_values_fail_naming_the_key(override, key):
     cfg = compose_config([override])
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):

@@ -179,6 +179,8 @@ def test_bench_writes_every_measured_key(tmp_path):
     assert bench["score"]["perceptual_floor_s"] == pytest.approx(
         bench["score"]["perceptual_gflop"] / bench["batching_bound"]["matmul_peak_gflop_per_s"])
     assert bench["score"]["perceptual_gflop"] > 0 and "GFLOP, at least" in (tmp_path / "bench" / "bench.md").read_text()
+    assert bench["score"]["kept_reference_per_object_s"] > bench["score"]["kept_reference_perceptual_s"] > 0
+    assert "with the GT's perceptual features kept" in (tmp_path / "bench" / "bench.md").read_text()
     assert 0 < bench["batching_bound"]["best_possible_gain"] and bench["batching_bound"]["matmul_peak_gflop_per_s"] > 0
     assert set(bench["methods"]) == {"prior", "spacecontrol", "mv", "tto", "ours", "ours_mv"}
     assert bench["peak_rss_mb"] > 0 and "guided GFLOP/s" in (tmp_path / "bench" / "bench.md").read_text()

@@ -7,10 +7,15 @@ already in the torch hub cache, and never triggers a download. ST-LPIPS
 works: it is a different metric, comparable between our own runs but not with published
 LPIPS numbers. Networks are built once per process and reused; ST-LPIPS AlexNet's first
 convolution and blur subsampling run as one stride-2 convolution (:mod:`stages.metrics.blur_fold`,
-the same values to float rounding).
+the same values to float rounding). The reference views' network features are kept for views
+scored again in the same process (:class:`ReferenceFeatures`): a sweep's later rows compute only
+their prediction's half of each distance, with the same values.
 """
 from __future__ import annotations
 
+import hashlib
+import itertools
+import math
 import warnings
 from pathlib import Path
 
@@ -60,6 +65,96 @@ def describe_perceptual(net: str, with_stlpips: bool = True) -> str:
     return f"{lpips_note}; also {_STLPIPS_NOTE}" if with_stlpips else lpips_note
 
 
+Features = list[torch.Tensor]
+"""One image's unit-normalised activations, one tensor per layer the distance compares."""
+
+
+class ReferenceFeatures:
+    """The reference views' features of each network, kept across the runs of one process.
+
+    A view set is kept when a later run scores it again (each run has its own PerceptualMetric:
+    the scoring stage builds one per experiment); the first run only notes its digest. So a
+    single run, whose method and prior branches score each object twice, keeps nothing, and a
+    sweep's second row keeps what its later rows then find here, running the network on their
+    prediction only. Keeping stops, without evicting, once ``budget_mb`` would be exceeded: a
+    sweep visits its objects in the same order in every row, so the first objects keep
+    hitting. About 86 MB per object (8 views of 256 x 256, ST-LPIPS AlexNet).
+    """
+
+    def __init__(self) -> None:
+        self._first_run: dict[tuple, int] = {}
+        self._kept: dict[tuple, list[Features]] = {}
+        self.kept_bytes = 0
+
+    def get(self, key: tuple) -> list[Features] | None:
+        """The kept features of ``key``'s views, or None."""
+        return self._kept.get(key)
+
+    def wants(self, key: tuple, budget_mb: float, run: int) -> bool:
+        """Whether features that ``run`` computes now for ``key`` should be offered (an earlier
+        run scored the views too, and there is room left); notes the first run to see them."""
+        first = self._first_run.setdefault(key, run)
+        return first != run and key not in self._kept and self.kept_bytes < budget_mb * 1e6
+
+    def keep(self, key: tuple, features: list[Features], budget_mb: float) -> None:
+        """Keep ``features`` for ``key`` if they fit within ``budget_mb`` and leave the machine,
+        the process's address-space limit and their device :data:`MEMORY_HEADROOM` to spare."""
+        size = sum(t.numel() * t.element_size() for view in features for t in view)
+        device = features[0][0].device
+        if self.kept_bytes + size <= budget_mb * 1e6 and memory_to_spare(device) >= size + MEMORY_HEADROOM:
+            self._kept[key] = features
+            self.kept_bytes += size
+
+
+_REFERENCES = ReferenceFeatures()
+_RUNS = itertools.count()
+MEMORY_HEADROOM = 1 << 30
+"""Bytes that kept reference features always leave free, of the machine's available memory, of
+the process's address-space limit (``ulimit -v``) and of a GPU's memory: a cache must never make
+a run fail."""
+
+
+def memory_to_spare(device: torch.device | str = "cpu") -> float:
+    """Bytes this process could still allocate: the lesser of the machine's available memory
+    and what ``ulimit -v`` leaves of the address space (Linux' /proc; unbounded elsewhere),
+    and on a CUDA ``device`` also of that device's free memory."""
+    import resource
+
+    device = torch.device(device)
+    spare = float(torch.cuda.mem_get_info(device)[0]) if device.type == "cuda" else math.inf
+    try:
+        with open("/proc/meminfo") as meminfo:
+            for line in meminfo:
+                if line.startswith("MemAvailable:"):
+                    spare = min(spare, int(line.split()[1]) * 1024)
+        limit = resource.getrlimit(resource.RLIMIT_AS)[0]
+        if limit != resource.RLIM_INFINITY:
+            with open("/proc/self/statm") as statm:
+                spare = min(spare, limit - int(statm.read().split()[0]) * resource.getpagesize())
+    except OSError:
+        pass
+    return spare
+
+
+def views_digest(images: np.ndarray) -> str:
+    """A digest of a uint8 view stack's shape and pixels (what identifies a reference view set)."""
+    return hashlib.blake2b(repr(images.shape).encode() + images.tobytes(), digest_size=16).hexdigest()
+
+
+def _features(model: torch.nn.Module, image: torch.Tensor) -> Features:
+    """The (ST-)LPIPS network's unit-normalised activations of one (1,3,H,W) image, as the
+    packages' own forward computes them (scaling layer of version 0.1, eps 1e-10)."""
+    scaled = model.scaling_layer(image) if model.version == "0.1" else image
+    return [out / (torch.sqrt(torch.sum(out ** 2, dim=1, keepdim=True)) + 1e-10) for out in model.net.forward(scaled)]
+
+
+def _feature_distance(model: torch.nn.Module, pred: Features, ref: Features) -> torch.Tensor:
+    """The learned distance between two images' features: per layer, the linear layer on the
+    squared difference averaged over space, summed over layers (the packages' forward)."""
+    layers = [model.lins[k]((p - r) ** 2).mean([2, 3], keepdim=True) for k, (p, r) in enumerate(zip(pred, ref))]
+    return sum(layers[1:], layers[0])
+
+
 def _build(kind: str, net: str, device: str) -> torch.nn.Module:
     key = (kind, net, device)
     if key not in _NETWORKS:
@@ -74,6 +169,8 @@ def _build(kind: str, net: str, device: str) -> torch.nn.Module:
 
             model = stlpips.LPIPS(net=net, variant="shift_tolerant", verbose=False)
             fold_blur_subsampling(model.net)
+        if not model.lpips or model.spatial:
+            raise ValueError(f"{kind}: expected the learned, spatially averaged distance")
         _NETWORKS[key] = model.eval().requires_grad_(False).to(device, memory_format=torch.channels_last)
     return _NETWORKS[key]
 
@@ -107,11 +204,17 @@ class PerceptualMetric:
     no squeeze weights). LPIPS is used only if torchvision's weight file is in the hub cache
     (``lpips_available``, ``lpips_reason`` tells why not and how to enable it). With
     ``allow_fallback`` ST-LPIPS is always computed too; without it, missing LPIPS weights
-    raise RuntimeError. ``device`` defaults to CUDA when available.
+    raise RuntimeError. ``device`` defaults to CUDA when available. ``reference_mb``: memory that
+    reference features may be kept in (:class:`ReferenceFeatures`; 0 neither keeps nor uses
+    any), in ``references`` (the process-wide store unless given); each metric counts as one run.
     """
 
     def __init__(self, net: str = "vgg", allow_fallback: bool = True, device: str | None = None,
-                 fallback_net: str | None = None) -> None:
+                 fallback_net: str | None = None, reference_mb: float = 0.0,
+                 references: ReferenceFeatures | None = None) -> None:
+        self.reference_mb = reference_mb
+        self.references = _REFERENCES if references is None else references
+        self._run = next(_RUNS)
         self.fallback_net = fallback_net or net
         if allow_fallback and self.fallback_net not in _STLPIPS_NETS:
             raise ValueError(f"ST-LPIPS has weights only for {_STLPIPS_NETS}, not {self.fallback_net!r}; use allow_fallback=False")
@@ -129,16 +232,25 @@ class PerceptualMetric:
         return describe_perceptual(self.net, self._stlpips is not None)
 
     @torch.inference_mode()
-    def _distance(self, model: torch.nn.Module, pred: torch.Tensor, gt: torch.Tensor) -> float:
-        """Mean over views of the network's per-view distance, one view pair per forward: the
-        first layer's full-resolution activations of a whole batch were the scoring stage's
-        memory peak (8 views of 256 x 256: 390 MB more), and one pair at a time is no slower.
-        Networks and images are channels-last, the layout oneDNN's CPU convolutions run
-        fastest in (ST-LPIPS on 8 pairs: 0.71 s against 1.21 s, values equal to 1e-6)."""
+    def _distance(self, kind: str, model: torch.nn.Module, pred: torch.Tensor, gt: torch.Tensor, digest: str) -> float:
+        """Mean over views of the network's per-view distance, one view at a time: the first
+        layer's full-resolution activations of a whole batch were the scoring stage's memory
+        peak (8 views of 256 x 256: 390 MB more), and one view at a time is no slower.
+        Networks and images are channels-last, the layout oneDNN's CPU convolutions run fastest
+        in (ST-LPIPS on 8 pairs: 0.71 s against 1.21 s, values equal to 1e-6). The reference's
+        features come from :class:`ReferenceFeatures` when kept there (``digest`` names them)."""
         def nhwc(image: torch.Tensor) -> torch.Tensor:
             return image[None].contiguous(memory_format=torch.channels_last)
 
-        return float(torch.cat([model(nhwc(p), nhwc(g)).reshape(-1) for p, g in zip(pred, gt)]).mean())
+        key = (kind, self.fallback_net if kind == "stlpips" else self.net, self.device, digest)
+        refs = self.references.get(key) if self.reference_mb > 0 else None
+        if refs is None and self.references.wants(key, self.reference_mb, self._run):
+            refs = [_features(model, nhwc(g)) for g in gt]
+            self.references.keep(key, refs, self.reference_mb)
+        distances = [_feature_distance(model, _features(model, nhwc(p)),
+                                       refs[i] if refs is not None else _features(model, nhwc(g)))
+                     for i, (p, g) in enumerate(zip(pred, gt))]
+        return float(torch.cat([d.reshape(-1) for d in distances]).mean())
 
     def compare(self, pred_images: np.ndarray | list[np.ndarray], gt_images: np.ndarray | list[np.ndarray]) -> dict:
         """Mean over views of each metric (the networks see one view pair at a time).
@@ -150,11 +262,12 @@ class PerceptualMetric:
         if pred.shape != gt.shape:
             raise ValueError(f"prediction and ground-truth views differ in shape: {pred.shape} vs {gt.shape}")
         pred_t, gt_t = to_tensor(pred).to(self.device), to_tensor(gt).to(self.device)
+        digest = views_digest(gt)
         metrics = {}
         if self._lpips is not None:
-            metrics["lpips"] = self._distance(self._lpips, pred_t, gt_t)
+            metrics["lpips"] = self._distance("lpips", self._lpips, pred_t, gt_t, digest)
         if self._stlpips is not None:
-            metrics[f"stlpips_{self.fallback_net}"] = self._distance(self._stlpips, pred_t, gt_t)
+            metrics[f"stlpips_{self.fallback_net}"] = self._distance("stlpips", self._stlpips, pred_t, gt_t, digest)
         from skimage.metrics import structural_similarity  # with scipy.stats, 0.6 s a cached run should not pay
 
         metrics["psnr"] = float(np.mean([psnr(p, g) for p, g in zip(pred, gt)]))

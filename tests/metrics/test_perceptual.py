@@ -1,6 +1,8 @@
 """Perceptual metrics: ST-LPIPS / PSNR / SSIM sanity, LPIPS only from cached weights, never a download."""
 from __future__ import annotations
 
+import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -116,3 +118,115 @@ def test_inputs_are_validated_and_scaled(metric):
         metric.compare(images(0, count=2), images(0, count=3))
     with pytest.raises(ValueError, match="uint8"):
         metric.compare(images(0).astype(np.float32), images(0))
+
+
+@pytest.fixture()
+def fresh_references() -> perceptual.ReferenceFeatures:
+    """An empty store of reference features."""
+    return perceptual.ReferenceFeatures()
+
+
+@pytest.mark.parametrize("kind, net", [("stlpips", "alex"), ("lpips", "squeeze")])
+def test_split_forward_equals_the_packages_forward(kind, net):
+    """Features of each image apart, then the learned distance: the packages' own forward's value,
+    bit for bit (LPIPS with a random, never downloaded backbone; squeeze has seven layers)."""
+    if kind == "lpips":
+        import lpips
+
+        with warnings.catch_warnings():  # lpips passes torchvision's deprecated `pretrained`
+            warnings.simplefilter("ignore", UserWarning)
+            model = lpips.LPIPS(net=net, pnet_rand=True, verbose=False).eval()
+    else:
+        model = perceptual._build(kind, net, "cpu")
+    pred, gt = to_tensor(images(4, count=1)), to_tensor(images(5, count=1))
+    with torch.inference_mode():
+        expected = model(pred, gt)
+        split = perceptual._feature_distance(model, perceptual._features(model, pred), perceptual._features(model, gt))
+    assert torch.equal(split, expected)
+
+
+def test_reference_features_are_kept_when_a_later_run_scores_the_views_again(empty_hub, fresh_references,
+                                                                             monkeypatch):
+    """The first run (one metric) keeps nothing however often it scores a view set; the second
+    keeps it, and every later one runs the network on its predictions only, with equal values."""
+    def run() -> PerceptualMetric:
+        return PerceptualMetric(net="alex", reference_mb=100, references=fresh_references)
+
+    pred, gt, other = images(6, count=2), images(7, count=2), images(8, count=2)
+    first_run = run()
+    first = first_run.compare(pred, gt)
+    assert first_run.compare(pred, gt) == first and fresh_references.kept_bytes == 0
+    assert run().compare(pred, gt) == first and fresh_references.kept_bytes > 0
+    calls = []
+    original = perceptual._features
+    monkeypatch.setattr(perceptual, "_features", lambda model, image: calls.append(1) or original(model, image))
+    assert run().compare(pred, gt) == first
+    assert len(calls) == 2, "a kept reference runs the network on the predictions only"
+    calls.clear()
+    run().compare(pred, other)
+    assert len(calls) == 4, "another reference is computed, not confused with the kept one"
+
+
+def test_reference_features_respect_the_budget(empty_hub, fresh_references, monkeypatch):
+    """Nothing is kept with budget 0, or beyond the budget; nothing already kept is evicted; a
+    metric with budget 0 does not use what another one kept."""
+    def runs(budget_mb: float, pred: np.ndarray, gt: np.ndarray, count: int = 2) -> None:
+        for _ in range(count):
+            PerceptualMetric(net="alex", reference_mb=budget_mb, references=fresh_references).compare(pred, gt)
+
+    gt = images(9, count=2)
+    runs(0, images(10, count=2), gt, count=3)
+    assert fresh_references.kept_bytes == 0
+    runs(1e6, images(10, count=2), gt)
+    size = fresh_references.kept_bytes
+    key = ("stlpips", "alex", "cpu", perceptual.views_digest(gt))
+    assert size > 0 and fresh_references.get(key) is not None
+    runs(1.5 * size / 1e6, images(10, count=2), images(11, count=2))
+    assert fresh_references.kept_bytes == size and fresh_references.get(key) is not None
+    calls = []
+    original = perceptual._features
+    monkeypatch.setattr(perceptual, "_features", lambda model, image: calls.append(1) or original(model, image))
+    runs(0, images(10, count=2), gt, count=1)
+    assert len(calls) == 4
+
+
+def test_the_scoring_stage_keeps_references_within_the_configured_budget(empty_hub):
+    from pipeline.context import Context
+    from stages.align_score import perceptual_metric
+    from tests.conftest import compose_config
+
+    cfg = compose_config(["debug=default", "perceptual_reference_mb=123"])
+    ctx = Context(cfg)
+    metric = perceptual_metric(ctx)
+    assert metric.reference_mb == 123 and metric.references is perceptual._REFERENCES
+    assert perceptual_metric(ctx.for_node(compose_config(["debug=default", "perceptual_reference_mb=123", "seed=1"]),
+                                          None)) is metric, "one run's nodes (method and prior branch) are one run"
+    assert perceptual_metric(Context(cfg)) is not metric, "another experiment is another run"
+
+
+def test_reference_features_leave_memory_to_spare(empty_hub, fresh_references, monkeypatch):
+    """Where the machine or ``ulimit -v`` has less than the headroom to spare, nothing is kept."""
+    monkeypatch.setattr(perceptual, "memory_to_spare", lambda device: perceptual.MEMORY_HEADROOM)
+    for _ in range(3):
+        PerceptualMetric(net="alex", reference_mb=1e6, references=fresh_references).compare(images(12, count=2),
+                                                                                            images(13, count=2))
+    assert fresh_references.kept_bytes == 0
+
+
+def test_memory_to_spare_reads_this_machine():
+    spare = perceptual.memory_to_spare()
+    assert 0 < spare and (spare == math.inf or spare < 1 << 50)
+
+
+def test_memory_to_spare_respects_the_address_space_limit(monkeypatch):
+    import resource
+
+    with open("/proc/self/statm") as statm:
+        used = int(statm.read().split()[0]) * resource.getpagesize()
+    monkeypatch.setattr(resource, "getrlimit", lambda which: (used + (100 << 20), resource.RLIM_INFINITY))
+    assert perceptual.memory_to_spare() < 200 << 20
+
+
+def test_memory_to_spare_on_a_gpu_counts_its_free_memory(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "mem_get_info", lambda device: (5 << 20, 80 << 30))
+    assert perceptual.memory_to_spare("cuda:0") == 5 << 20

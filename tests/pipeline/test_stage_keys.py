@@ -46,7 +46,7 @@ def test_steps_sweep_reuses_observations_only():
 def test_output_dir_and_tracking_change_nothing():
     a = keys([])
     b = keys(["paths.outputs=/somewhere/else", "tracking.uri=sqlite:////tmp/x.db", "tracking.experiment=other",
-              "backbone.batch_size=3"])
+              "backbone.batch_size=3", "perceptual_reference_mb=0", "threads=1"])
     assert a == b
 
 
