@@ -18,8 +18,8 @@ defaults:
 
 seed: 0
 threads: 2
-perceptual_reference_mb: 3000  # memory for the ground truth's perceptual features of views scored again in this
-                               # process (a sweep's later rows; ~86 MB per object); 0 keeps none. Results do not change
+perceptual_reference_mb: 3000  # memory for the ground truth's perceptual features of views that a later run of this
+                               # process scores again (a sweep's rows; ~86 MB per object); 0 keeps none. Results do not change
 paths:
   outputs: ${repo_root:}/outputs
   cache: ${paths.outputs}/cache

@@ -218,6 +218,7 @@ def test_memory_to_spare_reads_this_machine():
     assert 0 < spare and (spare == math.inf or spare < 1 << 50)
 
 
+@pytest.mark.skipif(not Path("/proc/self/statm").exists(), reason="reads Linux' /proc")
 def test_memory_to_spare_respects_the_address_space_limit(monkeypatch):
     import resource
 
