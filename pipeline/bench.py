@@ -8,8 +8,9 @@ objects as the guided step computes it, and in one pass over the batch), energy_
 chunked energy over the guided step at the largest batch) and energy_share_one_pass, energy_chunk,
 batching_gain and batching_bound, rays.{build_s, per_s}, score.per_object_s with a breakdown,
 score.{kept_reference_per_object_s, kept_reference_perceptual_s} (the same with the GT's perceptual
-features kept, as a sweep's later rows score), score.{perceptual_gflop, perceptual_floor_s} (the perceptual networks' GFLOP per object and the
-seconds they need at least at the matmul rate), methods.<name>.per_object_s, peak_rss_mb, the
+features kept, as a sweep's later rows score), score.{perceptual_gflop, perceptual_floor_s} (the
+perceptual networks' GFLOP per object and the seconds they need at least at the matmul rate),
+methods.<name>.per_object_s, peak_rss_mb, the
 machine it ran on, and bfloat16.{unguided_s, guided_s, speedup_unguided, speedup_guided} at the
 largest batch (the same step under bfloat16 autocast, only where the device computes bfloat16
 natively; null otherwise), and with ``bench.table2.enabled=true`` table2.{cold_s, cached_s}: the
@@ -219,6 +220,20 @@ def ray_build(experiment: Experiment, inputs) -> dict:
     return {"build_s": seconds, "per_s": 1.0 / seconds, "rays": int(rays.points.shape[0])}
 
 
+def _metric_with_kept_reference(perceptual: PerceptualMetric, gt_views) -> PerceptualMetric:
+    """A metric like ``perceptual`` whose store of its own already keeps ``gt_views``' features,
+    as a sweep's third row finds them (a first run notes the views, a second keeps them)."""
+    references = ReferenceFeatures()
+
+    def run() -> PerceptualMetric:
+        return PerceptualMetric(net=perceptual.net, fallback_net=perceptual.fallback_net, device=perceptual.device,
+                                reference_mb=math.inf, references=references)
+
+    for _ in range(2):
+        run().compare(gt_views, gt_views)
+    return run()
+
+
 def score_cost(experiment: Experiment, inputs, peak_gflop_per_s: float) -> dict:
     """Scoring time per object (prior samples of the first objects), with its breakdown; the GT's
     novel views come from the novel-views stage, as in the pipeline. Also the same scoring with
@@ -250,16 +265,9 @@ def score_cost(experiment: Experiment, inputs, peak_gflop_per_s: float) -> dict:
         for k, v in res.metrics.items():
             if k.startswith("time_"):
                 parts.setdefault(k[5:], []).append(v)
-        references = ReferenceFeatures()
-
-        def run_metric() -> PerceptualMetric:
-            return PerceptualMetric(net=perceptual.net, fallback_net=perceptual.fallback_net, device=perceptual.device,
-                                    reference_mb=math.inf, references=references)
-
-        for _ in range(2):  # a first run notes the views, a second keeps their features
-            run_metric().compare(novel.gt_views, novel.gt_views)
+        metric = _metric_with_kept_reference(perceptual, novel.gt_views)
         start = time.perf_counter()
-        kept_perceptual.append(score(run_metric()).metrics["time_perceptual_s"])
+        kept_perceptual.append(score(metric).metrics["time_perceptual_s"])
         kept_totals.append(time.perf_counter() - start)
     gt_views = ex.artifact(NOVEL, 0).gt_views  # the networks' work does not depend on what the images show
     plain = PerceptualMetric(net=perceptual.net, fallback_net=perceptual.fallback_net, device=perceptual.device)
