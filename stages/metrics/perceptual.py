@@ -143,15 +143,21 @@ def views_digest(images: np.ndarray) -> str:
 
 def _features(model: torch.nn.Module, image: torch.Tensor) -> Features:
     """The (ST-)LPIPS network's unit-normalised activations of one (1,3,H,W) image, as the
-    packages' own forward computes them (scaling layer of version 0.1, eps 1e-10)."""
+    packages' own forward computes them (their scaling layer of version 0.1 and their
+    ``normalize_tensor``, the same function in both packages)."""
+    from stlpips_pytorch.utils import normalize_tensor
+
     scaled = model.scaling_layer(image) if model.version == "0.1" else image
-    return [out / (torch.sqrt(torch.sum(out ** 2, dim=1, keepdim=True)) + 1e-10) for out in model.net.forward(scaled)]
+    return [normalize_tensor(out) for out in model.net.forward(scaled)]
 
 
 def _feature_distance(model: torch.nn.Module, pred: Features, ref: Features) -> torch.Tensor:
     """The learned distance between two images' features: per layer, the linear layer on the
-    squared difference averaged over space, summed over layers (the packages' forward)."""
-    layers = [model.lins[k]((p - r) ** 2).mean([2, 3], keepdim=True) for k, (p, r) in enumerate(zip(pred, ref))]
+    squared difference averaged over space (the packages' ``spatial_average``), summed over
+    layers, as their forward does."""
+    from stlpips_pytorch.stlpips import spatial_average
+
+    layers = [spatial_average(model.lins[k]((p - r) ** 2)) for k, (p, r) in enumerate(zip(pred, ref))]
     return sum(layers[1:], layers[0])
 
 
