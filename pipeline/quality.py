@@ -16,7 +16,12 @@ configured dataset, observability level and method (any override applies):
   group (``gt_violation_rate_by_likelihood``);
 - gt_energy_per_ray / ours_energy_per_ray: the configured likelihood's energy per ray of the
   ground truth (its occupancy as logits +-10) and of the method's final shapes, split into
-  the occupancy and free-space parts (unweighted: lambda_f is not applied).
+  the occupancy and free-space parts (unweighted: lambda_f is not applied);
+- ceiling_volume / prior_volume / ours_volume: each shape's occupied voxels against the ground truth's at the
+  same resolution (``ratio``: its voxels over the truth's; ``missed`` and ``extra``: the
+  truth's voxels it leaves empty and its voxels outside the truth, as fractions of the
+  truth's). CD normalises both shapes to the unit box, so a shape eroded or dilated all
+  round scores almost as well as the truth; these say which way a shape errs.
 """
 from __future__ import annotations
 
@@ -60,6 +65,23 @@ def _energy(likelihood, logits: torch.Tensor, obs) -> dict[str, float]:
     return {name: float(value[0]) for name, value in terms.items()}
 
 
+def volume_terms(logits: np.ndarray, gt: np.ndarray, threshold: float) -> dict[str, float]:
+    """A shape's occupied voxels (logit > ``threshold``) against the ground truth's boolean
+    occupancy ``gt`` at the same resolution: ratio (its voxels over the truth's), missed and
+    extra (the truth's voxels left empty, its voxels outside the truth; fractions of the
+    truth's voxels). What CD, which normalises scale away, does not see."""
+    pred, truth = logits > threshold, gt.astype(bool)
+    count = max(int(truth.sum()), 1)
+    return {"ratio": float(pred.sum() / count), "missed": float((truth & ~pred).sum() / count),
+            "extra": float((pred & ~truth).sum() / count)}
+
+
+def _decoded(experiment: Experiment, prefix: str) -> list:
+    """The decoded entries of the method (METHOD_PREFIX) or baseline (BASELINE_PREFIX) branch."""
+    ex = experiment.executor
+    return ex.artifacts(ex.graph.node(ex.graph.results[prefix]).upstream["decode"])
+
+
 def reference_rows(experiment: Experiment) -> list[dict]:
     """Per object: ceiling, observed, violation rates and energies (see the module docstring);
     the energies read the observations stage's counts where the graph ran it."""
@@ -68,12 +90,12 @@ def reference_rows(experiment: Experiment) -> list[dict]:
     likelihood = likelihood_of(g)
     others = {name: instantiate(g.likelihoods[name]) for name in g.likelihoods}
     ex = experiment.executor
-    ours = ex.artifacts(ex.graph.node(ex.graph.results[METHOD_PREFIX]).upstream["decode"])
+    ours, prior = _decoded(experiment, METHOD_PREFIX), _decoded(experiment, BASELINE_PREFIX)
     counted = ex.artifacts(OBSERVATIONS) if OBSERVATIONS in ex.runs else [None] * len(ours)
     rows = []
-    per_object = zip(experiment.objects, ex.artifacts(RENDER), ours, counted)
-    for spec, views, decoded, obs in tqdm(per_object, total=len(ours), desc="reference_rows", unit="object",
-                                          dynamic_ncols=True):
+    per_object = zip(experiment.objects, ex.artifacts(RENDER), ours, prior, counted)
+    for spec, views, decoded, prior_decoded, obs in tqdm(per_object, total=len(ours), desc="reference_rows",
+                                                         unit="object", dynamic_ncols=True):
         gt_mesh = load_mesh(views.gt_path)
         gt = torch.from_numpy(occupancy_grid(gt_mesh, backbone.grid_resolution))
         rays = likelihood_rays(level_rays(cfg, spec.object_id, views, noise_seed(cfg.seed, spec.object_id)))
@@ -88,6 +110,9 @@ def reference_rows(experiment: Experiment) -> list[dict]:
         obs = obs if obs is not None else likelihood.observe(rays, backbone.grid_resolution)
         row["gt_energy_per_ray"] = _energy(likelihood, occupancy_logits(gt), obs)
         row["ours_energy_per_ray"] = _energy(likelihood, torch.from_numpy(decoded.logits), obs)
+        row["ceiling_volume"] = volume_terms(ceiling, gt.numpy(), cfg.decode.threshold)
+        row["prior_volume"] = volume_terms(prior_decoded.logits, gt.numpy(), cfg.decode.threshold)
+        row["ours_volume"] = volume_terms(decoded.logits, gt.numpy(), cfg.decode.threshold)
         rows.append(row)
     return rows
 
@@ -132,7 +157,8 @@ def summarise(cfg: DictConfig, outcome, refs: list[dict], shuffled: list[float])
               "gt_violation_rate": _mean(refs, "gt_violation_rate"),
               "gt_violation_rate_by_likelihood": _mean_parts(refs, "gt_violation_rate_by_likelihood"),
               "gt_energy_per_ray": _mean_parts(refs, "gt_energy_per_ray"),
-              "ours_energy_per_ray": _mean_parts(refs, "ours_energy_per_ray")}
+              "ours_energy_per_ray": _mean_parts(refs, "ours_energy_per_ray"),
+              **{f"{row}_volume": _mean_parts(refs, f"{row}_volume") for row in ("ceiling", "prior", "ours")}}
     result["cd_ratio_prior_over_shuffled"] = result["prior_cd"] / result["shuffled_cd"]
     result["ours_over_ceiling_cd"] = result["ours_cd"] / result["ceiling_cd"]
     result["ours_over_observed_cd"] = result["ours_cd"] / result["observed_cd"]
@@ -160,8 +186,16 @@ def to_markdown(r: dict) -> str:
             f"- rays on which the ground truth violates the likelihood: {r['gt_violation_rate']:.4f} ({rates})\n"
             f"- energy per ray, occupancy / free: ground truth {gt['occupancy']:.3f} / {gt['free']:.3f}, "
             f"{r['method']} {ours['occupancy']:.3f} / {ours['free']:.3f}\n"
+            f"- occupied volume against the ground truth's (ratio; missed / extra, fractions of the truth's voxels; "
+            f"CD normalises scale away and cannot see this): ceiling {_volume_text(r['ceiling_volume'])}, "
+            f"prior {_volume_text(r['prior_volume'])}, "
+            f"{r['method']} {_volume_text(r['ours_volume'])}\n"
             f"- VAE IoU {r['vae_iou']:.3f}; prior CD / shuffled-image CD {r['cd_ratio_prior_over_shuffled']:.3f} "
             f"(shuffled CD {r['shuffled_cd']:.2f})\n")
+
+
+def _volume_text(volume: dict[str, float]) -> str:
+    return f"{volume['ratio']:.3f} ({volume['missed']:.3f} / {volume['extra']:.3f})"
 
 
 def named_stem(cfg: DictConfig) -> str:

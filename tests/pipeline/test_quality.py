@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -23,8 +24,12 @@ def quality_store(tmp_path_factory):
 def test_quality_writes_every_reference_row(quality_store):
     store, result = quality_store
     for key in ("ceiling_cd", "ceiling_iou", "observed_cd", "observed_iou", "prior_cd", "prior_iou", "ours_cd",
-                "ours_iou", "gt_violation_rate", "gt_energy_per_ray", "ours_energy_per_ray", "shuffled_cd"):
+                "ours_iou", "gt_violation_rate", "gt_energy_per_ray", "ours_energy_per_ray", "shuffled_cd",
+                "ceiling_volume", "prior_volume", "ours_volume"):
         assert key in result, key
+    for row in result["per_object"]:
+        volume = row["ours_volume"]
+        assert volume["ratio"] == pytest.approx(1 - volume["missed"] + volume["extra"])
     assert set(result["gt_energy_per_ray"]) >= {"occupancy", "free"}
     assert result["objects"] == 2 and len(result["per_object"]) == 2
     assert result["ceiling_iou"] > result["prior_iou"] and result["ceiling_cd"] < result["prior_cd"]
@@ -56,6 +61,20 @@ def test_reported_energies_equal_a_fresh_count(quality_store):
         gt = occupancy_logits(torch.from_numpy(occupancy_grid(load_mesh(views.gt_path), cfg.backbone.grid_resolution)))
         assert row["gt_energy_per_ray"] == pytest.approx(_energy(likelihood, gt, fresh), rel=1e-5)
     assert [r["gt_energy_per_ray"] for r in rows] == [o["gt_energy_per_ray"] for o in result["per_object"]]
+
+
+def test_volume_terms_say_which_way_a_shape_errs():
+    from pipeline.quality import volume_terms
+
+    truth = np.zeros((8, 8, 8), dtype=bool)
+    truth[2:6, 2:6, 2:6] = True                         # 64 voxels
+    eroded = np.where(truth, -1.0, -5.0)
+    eroded[3:5, 3:5, 3:5] = 5.0                         # its 8 inner voxels
+    assert volume_terms(eroded, truth, 0.0) == pytest.approx({"ratio": 8 / 64, "missed": 56 / 64, "extra": 0.0})
+    shifted = np.full((8, 8, 8), -5.0)
+    shifted[3:7, 2:6, 2:6] = 5.0                        # the same cube one voxel along x
+    assert volume_terms(shifted, truth, 0.0) == pytest.approx({"ratio": 1.0, "missed": 16 / 64, "extra": 16 / 64})
+    assert volume_terms(shifted, truth, 6.0)["ratio"] == 0.0, "the threshold decides what is occupied"
 
 
 def test_copies_of_validation_runs_and_other_seeds_keep_their_own_names():
