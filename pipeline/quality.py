@@ -17,11 +17,11 @@ configured dataset, observability level and method (any override applies):
 - gt_energy_per_ray / ours_energy_per_ray: the configured likelihood's energy per ray of the
   ground truth (its occupancy as logits +-10) and of the method's final shapes, split into
   the occupancy and free-space parts (unweighted: lambda_f is not applied);
-- ceiling_volume / prior_volume / ours_volume: each shape's occupied voxels against the ground truth's at the
-  same resolution (``ratio``: its voxels over the truth's; ``missed`` and ``extra``: the
-  truth's voxels it leaves empty and its voxels outside the truth, as fractions of the
-  truth's). CD normalises both shapes to the unit box, so a shape eroded or dilated all
-  round scores almost as well as the truth; these say which way a shape errs.
+- ceiling_volume / prior_volume / ours_volume: each shape's occupied voxels against the
+  ground truth's at the same resolution (``ratio``: its voxels over the truth's; ``missed``
+  and ``extra``: the truth's voxels it leaves empty and its voxels outside the truth, as
+  fractions of the truth's). CD normalises both shapes to the unit box, so a shape eroded or
+  dilated all round scores almost as well as the truth; these say which way a shape errs.
 """
 from __future__ import annotations
 
@@ -39,7 +39,7 @@ from pipeline.cache import write_report
 from pipeline.experiment import Experiment
 from pipeline.graph import BASELINE_PREFIX, METHOD_PREFIX, OBSERVATIONS, RENDER, method_config
 from pipeline.summary import labelled_grid
-from stages.align_score import voxel_iou
+from stages.align_score import volume_terms, voxel_iou
 from stages.datasets.meshing import load_mesh, occupancy_grid
 from stages.decode import logits_to_mesh
 from stages.guidance.likelihoods import occupancy_logits
@@ -63,17 +63,6 @@ def _energy(likelihood, logits: torch.Tensor, obs) -> dict[str, float]:
     """The likelihood's per-ray energy terms of one logit grid on counted observations."""
     terms = ray_nll_terms(likelihood.grid_logits(logits[None].float()), obs, reduction="per_ray")
     return {name: float(value[0]) for name, value in terms.items()}
-
-
-def volume_terms(logits: np.ndarray, gt: np.ndarray, threshold: float) -> dict[str, float]:
-    """A shape's occupied voxels (logit > ``threshold``) against the ground truth's boolean
-    occupancy ``gt`` at the same resolution: ratio (its voxels over the truth's), missed and
-    extra (the truth's voxels left empty, its voxels outside the truth; fractions of the
-    truth's voxels). What CD, which normalises scale away, does not see."""
-    pred, truth = logits > threshold, gt.astype(bool)
-    count = max(int(truth.sum()), 1)
-    return {"ratio": float(pred.sum() / count), "missed": float((truth & ~pred).sum() / count),
-            "extra": float((pred & ~truth).sum() / count)}
 
 
 def _decoded(experiment: Experiment, prefix: str) -> list:

@@ -43,6 +43,17 @@ def voxel_iou(logits: np.ndarray, gt_mesh: trimesh.Trimesh, threshold: float) ->
     return float(np.logical_and(gt, pred).sum() / union) if union else 1.0
 
 
+def volume_terms(logits: np.ndarray, gt: np.ndarray, threshold: float) -> dict[str, float]:
+    """A shape's occupied voxels (logit > ``threshold``) against the ground truth's boolean
+    occupancy ``gt`` at the same resolution: ratio (its voxels over the truth's), missed and
+    extra (the truth's voxels left empty, its voxels outside the truth; fractions of the
+    truth's voxels). What CD, which normalises scale away, does not see."""
+    pred, truth = logits > threshold, gt.astype(bool)
+    count = max(int(truth.sum()), 1)
+    return {"ratio": float(pred.sum() / count), "missed": float((truth & ~pred).sum() / count),
+            "extra": float((pred & ~truth).sum() / count)}
+
+
 def perceptual_metric(ctx):
     """The configured perceptual metric, built once per context; it keeps the ground truth's
     features for views scored again in the process within ``perceptual_reference_mb`` (memory,

@@ -64,7 +64,7 @@ def test_reported_energies_equal_a_fresh_count(quality_store):
 
 
 def test_volume_terms_say_which_way_a_shape_errs():
-    from pipeline.quality import volume_terms
+    from stages.align_score import volume_terms
 
     truth = np.zeros((8, 8, 8), dtype=bool)
     truth[2:6, 2:6, 2:6] = True                         # 64 voxels
