@@ -99,9 +99,8 @@ def reference_rows(experiment: Experiment) -> list[dict]:
         obs = obs if obs is not None else likelihood.observe(rays, backbone.grid_resolution)
         row["gt_energy_per_ray"] = _energy(likelihood, occupancy_logits(gt), obs)
         row["ours_energy_per_ray"] = _energy(likelihood, torch.from_numpy(decoded.logits), obs)
-        row["ceiling_volume"] = volume_terms(ceiling, gt.numpy(), cfg.decode.threshold)
-        row["prior_volume"] = volume_terms(prior_decoded.logits, gt.numpy(), cfg.decode.threshold)
-        row["ours_volume"] = volume_terms(decoded.logits, gt.numpy(), cfg.decode.threshold)
+        for name, logits in (("ceiling", ceiling), ("prior", prior_decoded.logits), ("ours", decoded.logits)):
+            row[f"{name}_volume"] = volume_terms(logits, gt.numpy(), cfg.decode.threshold)
         rows.append(row)
     return rows
 

@@ -151,6 +151,11 @@ def _features(model: torch.nn.Module, image: torch.Tensor) -> Features:
     return [normalize_tensor(out) for out in model.net.forward(scaled)]
 
 
+def _nhwc(image: torch.Tensor) -> torch.Tensor:
+    """One (3,H,W) image as a channels-last (1,3,H,W) batch."""
+    return image[None].contiguous(memory_format=torch.channels_last)
+
+
 def _feature_distance(model: torch.nn.Module, pred: Features, ref: Features) -> torch.Tensor:
     """The learned distance between two images' features: per layer, the linear layer on the
     squared difference averaged over space (the packages' ``spatial_average``), summed over
@@ -237,24 +242,32 @@ class PerceptualMetric:
         """Human-readable note on which perceptual metrics are reported and why."""
         return describe_perceptual(self.net, self._stlpips is not None)
 
+    def _kept_reference(self, kind: str, model: torch.nn.Module, gt: torch.Tensor, digest: str | None
+                        ) -> list[Features] | None:
+        """The reference views' features from :class:`ReferenceFeatures` (``digest`` names them),
+        computed here and offered to the store when a later run scores them; None otherwise, and
+        always with no budget (``digest`` None: the store is neither read nor told of the views)."""
+        if digest is None:
+            return None
+        key = (kind, self.fallback_net if kind == "stlpips" else self.net, self.device, digest)
+        refs = self.references.get(key)
+        if refs is None and self.references.wants(key, self.reference_mb, self._run):
+            refs = [_features(model, _nhwc(g)) for g in gt]
+            self.references.keep(key, refs, self.reference_mb)
+        return refs
+
     @torch.inference_mode()
-    def _distance(self, kind: str, model: torch.nn.Module, pred: torch.Tensor, gt: torch.Tensor, digest: str) -> float:
+    def _distance(self, kind: str, model: torch.nn.Module, pred: torch.Tensor, gt: torch.Tensor,
+                  digest: str | None) -> float:
         """Mean over views of the network's per-view distance, one view at a time: the first
         layer's full-resolution activations of a whole batch were the scoring stage's memory
         peak (8 views of 256 x 256: 390 MB more), and one view at a time is no slower.
         Networks and images are channels-last, the layout oneDNN's CPU convolutions run fastest
         in (ST-LPIPS on 8 pairs: 0.71 s against 1.21 s, values equal to 1e-6). The reference's
-        features come from :class:`ReferenceFeatures` when kept there (``digest`` names them)."""
-        def nhwc(image: torch.Tensor) -> torch.Tensor:
-            return image[None].contiguous(memory_format=torch.channels_last)
-
-        key = (kind, self.fallback_net if kind == "stlpips" else self.net, self.device, digest)
-        refs = self.references.get(key) if self.reference_mb > 0 else None
-        if refs is None and self.references.wants(key, self.reference_mb, self._run):
-            refs = [_features(model, nhwc(g)) for g in gt]
-            self.references.keep(key, refs, self.reference_mb)
-        distances = [_feature_distance(model, _features(model, nhwc(p)),
-                                       refs[i] if refs is not None else _features(model, nhwc(g)))
+        features come from :meth:`_kept_reference` when kept."""
+        refs = self._kept_reference(kind, model, gt, digest)
+        distances = [_feature_distance(model, _features(model, _nhwc(p)),
+                                       refs[i] if refs is not None else _features(model, _nhwc(g)))
                      for i, (p, g) in enumerate(zip(pred, gt))]
         return float(torch.cat([d.reshape(-1) for d in distances]).mean())
 
@@ -268,7 +281,7 @@ class PerceptualMetric:
         if pred.shape != gt.shape:
             raise ValueError(f"prediction and ground-truth views differ in shape: {pred.shape} vs {gt.shape}")
         pred_t, gt_t = to_tensor(pred).to(self.device), to_tensor(gt).to(self.device)
-        digest = views_digest(gt)
+        digest = views_digest(gt) if self.reference_mb > 0 else None
         metrics = {}
         if self._lpips is not None:
             metrics["lpips"] = self._distance("lpips", self._lpips, pred_t, gt_t, digest)
