@@ -78,6 +78,51 @@ def test_flow_is_deterministic_and_shaped():
     assert torch.equal(out_a, b(x, t, b.encode_condition(*args)))
 
 
+def test_inference_mlp_in_chunks_equals_the_modules(monkeypatch):
+    """Without autograd the block MLP runs in row chunks with the sigmoid-form GELU: the same
+    values as the modules to float rounding, across a chunk boundary; with autograd (training,
+    gradients through the network) it is the modules themselves."""
+    from stages.backbones.tiny import model
+    from stages.backbones.tiny.model import MLP_CHUNK_ROWS, DiTBlock, tanh_gelu, token_mlp
+
+    chunk_rows = []
+    monkeypatch.setattr(model, "tanh_gelu", lambda part: chunk_rows.append(part.shape[0]) or tanh_gelu(part))
+    torch.manual_seed(0)
+    mlp = DiTBlock(32, 4).mlp
+    h = torch.randn(3, MLP_CHUNK_ROWS // 2 + 5, 32) * 3
+    x = torch.linspace(-12, 12, 2001)
+    torch.testing.assert_close(tanh_gelu(x), torch.nn.functional.gelu(x, approximate="tanh"), rtol=1e-6, atol=1e-6)
+    with torch.no_grad():
+        expected = mlp(h)
+        chunked = token_mlp(mlp, h)
+    assert chunked.shape == expected.shape and chunk_rows == [MLP_CHUNK_ROWS, h.shape[0] * h.shape[1] - MLP_CHUNK_ROWS]
+    torch.testing.assert_close(chunked, expected, rtol=1e-5, atol=1e-6)
+    hg = h.clone().requires_grad_(True)
+    traced = token_mlp(mlp, hg)
+    assert torch.equal(traced, mlp(hg)) and traced.grad_fn is not None and len(chunk_rows) == 2
+
+
+def test_conditioning_keeps_its_keys_values_and_cfg_pair_only_without_autograd():
+    """A sampler's later steps reuse the image tokens' key-value projections and the CFG pair
+    kept on the conditioning: the same velocity bit for bit; with autograd nothing is kept."""
+    backbone = TinyBackbone.random(seed=0)
+    with torch.no_grad():
+        for weight in backbone.flow.parameters():  # adaLN-zero would make every velocity 0
+            weight.normal_(0.0, 0.05)
+    cond = backbone.condition(_views(2))
+    x, t = {"shape": torch.randn(2, 512, 8)}, torch.tensor([0.5])
+    with torch.no_grad():
+        first = backbone.velocity(x, t, cond, cfg_strength=2.0)["shape"]
+        kept = len(cond.memo)
+        again = backbone.velocity(x, t, cond, cfg_strength=2.0)["shape"]
+    assert kept == 1 and len(cond.memo[(backbone.flow, "with_null")].memo) == backbone.cfg.depth
+    assert torch.equal(first, again) and first.abs().max() > 0
+    traced_cond = backbone.condition(_views(2))
+    traced = backbone.velocity({"shape": x["shape"].requires_grad_(True)}, t, traced_cond, cfg_strength=2.0)["shape"]
+    assert traced_cond.memo == {} and traced.grad_fn is not None
+    torch.testing.assert_close(traced, first, rtol=1e-4, atol=1e-5)
+
+
 def test_conditioning_in_chunks_equals_one_forward_per_view():
     """A batch larger than CONDITION_CHUNK is encoded in chunks; each view's conditioning is
     the one it gets alone."""

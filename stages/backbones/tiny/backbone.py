@@ -133,15 +133,19 @@ class TinyBackbone(Backbone):
         t = t.expand(B) if t.dim() == 1 and t.numel() == 1 else t.reshape(B)
         use_cfg = cfg_strength != 0 and cfg_active(float(t[0]), cfg_interval)
         if use_cfg:
-            null = self.flow.null_condition(B)
-            both = Conditioning(torch.cat([cond.proj, null.proj]), torch.cat([cond.tokens, null.tokens]),
-                                torch.cat([cond.glob, null.glob]))
+            both = cond.cached((self.flow, "with_null"), lambda: self._with_null(cond))
             v_all, weights = self._flow(torch.cat([shape, shape]), torch.cat([t, t]), both, return_attention)
             v = cfg_combine(v_all[:B], v_all[B:], cfg_strength)
             weights = [w[:B] for w in weights] if weights else None
         else:
             v, weights = self._flow(shape, t, cond, return_attention)
         return ({"shape": v}, weights) if return_attention else {"shape": v}
+
+    def _with_null(self, cond: Conditioning) -> Conditioning:
+        """The conditioning followed by as many null conditionings: CFG's batch of 2B."""
+        null = self.flow.null_condition(cond.glob.shape[0])
+        return Conditioning(torch.cat([cond.proj, null.proj]), torch.cat([cond.tokens, null.tokens]),
+                            torch.cat([cond.glob, null.glob]))
 
     def _flow(self, shape: torch.Tensor, t: torch.Tensor, cond: Conditioning, want_weights: bool):
         """The velocity network at the backbone's dtype: (velocity, attention or None), float32."""

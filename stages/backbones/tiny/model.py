@@ -9,7 +9,8 @@ conditioning is camera-aware (the view's pose is part of the conditioning).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, asdict
+from dataclasses import dataclass, asdict, field
+from typing import Callable
 
 import torch
 import torch.nn.functional as F
@@ -145,17 +146,55 @@ class CrossAttention(nn.Module):
         self.heads = heads
         self.q, self.kv, self.out = nn.Linear(width, width), nn.Linear(width, 2 * width), nn.Linear(width, width)
 
-    def forward(self, x: torch.Tensor, ctx: torch.Tensor, want_weights: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def forward(self, x: torch.Tensor, ctx: torch.Tensor, want_weights: bool,
+                memo: "Conditioning | None" = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Attention of tokens x to the context tokens; the context's keys and values are taken
+        from ``memo`` (the conditioning they belong to, which keeps them across sampling steps)."""
         B, N, W = x.shape
         h = self.heads
         q = self.q(x).view(B, N, h, W // h).transpose(1, 2)
-        k, v = self.kv(ctx).view(B, ctx.shape[1], 2, h, W // h).permute(2, 0, 3, 1, 4)
+        kv = memo.cached(self, lambda: self.kv(ctx)) if memo is not None else self.kv(ctx)
+        k, v = kv.view(B, ctx.shape[1], 2, h, W // h).permute(2, 0, 3, 1, 4)
         if not want_weights:
             y = F.scaled_dot_product_attention(q, k, v)
             return self.out(y.transpose(1, 2).reshape(B, N, W)), None
         attn = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(W // h), dim=-1)
         y = (attn @ v).transpose(1, 2).reshape(B, N, W)
         return self.out(y), attn.mean(dim=1)
+
+
+MLP_CHUNK_ROWS = 1024
+"""Token rows per pass of the inference MLP: a chunk's hidden activations (1024 x 4 * width
+floats, 2 MB at width 128) stay in the CPU's caches between the two layers."""
+
+_GELU_SCALE = 2.0 * math.sqrt(2.0 / math.pi)
+
+
+def tanh_gelu(h: torch.Tensor) -> torch.Tensor:
+    """GELU's tanh approximation, 0.5 h (1 + tanh(a)) = h sigmoid(2a) with a = sqrt(2 / pi)
+    (h + 0.044715 h^3), computed in one new tensor (``h`` is left as it is): on this CPU
+    build torch's tanh costs about four sigmoids, so the sigmoid form is about twice as fast
+    as ``F.gelu(approximate="tanh")`` and equal to it to float rounding."""
+    u = h * h
+    u.mul_(0.044715 * _GELU_SCALE).add_(_GELU_SCALE).mul_(h)
+    return u.sigmoid_().mul_(h)
+
+
+def token_mlp(mlp: nn.Sequential, h: torch.Tensor) -> torch.Tensor:
+    """The block's MLP (Linear, tanh GELU, Linear) on tokens (B, N, W).
+
+    Inference on CPU (no autograd, no autocast) runs it MLP_CHUNK_ROWS token rows at a time
+    with the sigmoid-form GELU: the MLP at batch 60 (a CFG step of 30 objects) took 9 ms
+    against 17 ms as one pass on a 2-core AMD EPYC (docs/benchmarks.md), equal to float rounding.
+    Training, gradients through the network, autocast and other devices use the modules as they are.
+    """
+    if torch.is_grad_enabled() or not h.is_cpu or torch.is_autocast_enabled("cpu"):
+        return mlp(h)
+    first, last = mlp[0], mlp[2]
+    rows = h.reshape(-1, h.shape[-1])
+    chunks = [torch.addmm(last.bias, tanh_gelu(torch.addmm(first.bias, part, first.weight.t())), last.weight.t())
+              for part in rows.split(MLP_CHUNK_ROWS)]
+    return (chunks[0] if len(chunks) == 1 else torch.cat(chunks)).view(*h.shape[:-1], last.out_features)
 
 
 class DiTBlock(nn.Module):
@@ -173,23 +212,42 @@ class DiTBlock(nn.Module):
         nn.init.zeros_(self.ada[1].weight)
         nn.init.zeros_(self.ada[1].bias)
 
-    def forward(self, x, c, ctx, want_weights: bool):
+    def forward(self, x, c, ctx, want_weights: bool, memo: "Conditioning | None" = None):
         s1, b1, g1, s2, b2, g2 = self.ada(c)[:, None].chunk(6, dim=-1)
         h = self.norm1(x) * (1 + s1) + b1
         x = x + g1 * self.attn(h, h, h, need_weights=False)[0]
-        y, weights = self.cross(self.norm2(x), ctx, want_weights)
+        y, weights = self.cross(self.norm2(x), ctx, want_weights, memo)
         x = x + y
         h = self.norm3(x) * (1 + s2) + b2
-        return x + g2 * self.mlp(h), weights
+        return x + g2 * token_mlp(self.mlp, h), weights
+
 
 
 @dataclass
 class Conditioning:
-    """Per-sample conditioning computed once: projected token features, image tokens, global vector."""
+    """Per-sample conditioning computed once: projected token features, image tokens, global vector.
+
+    ``memo`` keeps what a sampler would otherwise recompute from these tensors at every step
+    (:meth:`cached`): each cross-attention's keys and values of the image tokens, and the
+    conditioning paired with the null one for CFG.
+    """
 
     proj: torch.Tensor
     tokens: torch.Tensor
     glob: torch.Tensor
+    memo: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def cached(self, key, compute: Callable[[], object]):
+        """``compute()``, kept under ``key`` and returned again on later calls without autograd
+        (values that depend only on this conditioning and fixed weights: at batch 30 the six
+        blocks' key-value projections of the image tokens were 10 % of an unguided step). With
+        autograd on (training, gradients through the network) it is computed every time, so
+        no graph outlives its step."""
+        if torch.is_grad_enabled():
+            return compute()
+        if key not in self.memo:
+            self.memo[key] = compute()
+        return self.memo[key]
 
     def index(self, idx) -> "Conditioning":
         """Sub-batch."""
@@ -294,7 +352,7 @@ class FlowDiT(nn.Module):
         c = self.t_mlp(timestep_embedding(t * 1000.0, self.cfg.width)) + self.g_mlp(cond.glob)
         weights = []
         for block in self.blocks:
-            h, w = block(h, c, cond.tokens, want_weights)
+            h, w = block(h, c, cond.tokens, want_weights, cond)
             weights.append(w)
         shift, scale = self.ada_out(c)[:, None].chunk(2, dim=-1)
         out = self.unpatchify(self.out(self.norm_out(h) * (1 + scale) + shift))
