@@ -222,7 +222,6 @@ class DiTBlock(nn.Module):
         return x + g2 * token_mlp(self.mlp, h), weights
 
 
-
 @dataclass
 class Conditioning:
     """Per-sample conditioning computed once: projected token features, image tokens, global vector.
