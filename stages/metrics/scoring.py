@@ -76,8 +76,10 @@ def score_object(pred_mesh: trimesh.Trimesh | None, gt_mesh: trimesh.Trimesh, no
     """
     start = time.perf_counter()
     with ThreadPoolExecutor(1) as renderer:
-        pred_render = renderer.submit(_timed_render, None if is_empty(pred_mesh) else pred_mesh, novel_cameras)
-        gt_render = renderer.submit(_timed_render, gt_mesh, novel_cameras) if gt_views is None else None
+        # The render thread pickles its own copies: a trimesh fills its caches as it is read,
+        # and the geometry below reads the same meshes meanwhile.
+        pred_render = renderer.submit(_timed_render, None if is_empty(pred_mesh) else pred_mesh.copy(), novel_cameras)
+        gt_render = renderer.submit(_timed_render, gt_mesh.copy(), novel_cameras) if gt_views is None else None
         geometry = evaluate_geometry(pred_mesh, gt_mesh, num_points=num_points, seed=seed, icp=icp, chamfer=chamfer,
                                      rotation_invariant=rotation_invariant)
         metrics = dict(geometry.metrics)
