@@ -4,8 +4,10 @@ Prints a table and writes outputs/bench/bench.{json,md}. Keys: step.<batch>.{ung
 guided_s, floor_s, ratio, overhead_vs_floor, guided_gflop, guided_gflop_per_s, guided_op_shares}
 (floor = one forward + backward of the velocity network and the decoder alone), energy_s and
 energy_one_pass_s (the energy alone on fixed logits: in chunks of ``backbone.energy_chunk``
-objects as the guided step computes it, and in one pass over the batch), energy_share (the
-chunked energy over the guided step at the largest batch) and energy_share_one_pass, energy_chunk,
+objects as the guided step computes it, and in one pass over the batch) and energy_torch_s (the
+chunked energy through the PyTorch path), energy_share (the chunked energy over the guided step at
+the largest batch), energy_share_one_pass and energy_share_torch, energy_chunk, energy_kernel
+(``compiled`` or ``torch``: what ``backbone.energy_kernel`` ran),
 batching_gain and batching_bound, rays.{build_s, per_s}, score.per_object_s with a breakdown,
 score.{kept_reference_per_object_s, kept_reference_perceptual_s} (the same with the GT's perceptual
 features kept, as a sweep's later rows score), score.{perceptual_gflop, perceptual_floor_s} (the
@@ -52,7 +54,7 @@ from stages.inputs import object_inputs
 from stages.methods.base import view_batch
 from stages.methods.guided import GuidanceTrace, guided_velocity, ray_energy
 from stages.methods.multiview import single_view
-from stages.methods.ours import guidance_settings, likelihood_of, likelihood_rays, observe
+from stages.methods.ours import guidance_settings, kernel_factor, likelihood_of, likelihood_rays, observe
 from stages.metrics.perceptual import PerceptualMetric, ReferenceFeatures
 from stages.metrics.scoring import score_object
 
@@ -94,8 +96,9 @@ def step_calls(cfg: DictConfig, bb: Backbone, inputs, batch: int) -> dict[str, C
     base = single_view(bb, cond, cfg.sampler.cfg_strength, interval)
     likelihood = likelihood_of(cfg.guidance)
     obs = observe(likelihood, objs, bb)
+    factor = kernel_factor(likelihood, cfg)
     energy = ray_energy(bb.decode_logits, obs, cfg.guidance.lambda_f, cfg.guidance.reduction, cfg.guidance.terms,
-                        likelihood.grid_logits, cfg.backbone.energy_chunk)
+                        likelihood.grid_logits, cfg.backbone.energy_chunk, factor)
     guided = guided_velocity(base, energy, guidance_settings(cfg.guidance), GuidanceTrace())
     x = {"shape": torch.stack([o.noise for o in objs]).to(bb.device)}
     t = torch.tensor([0.3], device=bb.device)
@@ -116,8 +119,9 @@ def step_calls(cfg: DictConfig, bb: Backbone, inputs, batch: int) -> dict[str, C
 
     logits = bb.decode_logits(x["shape"]).detach()
     return {"unguided_s": unguided_step, "guided_s": guided_step, "floor_s": floor,
-            "energy_s": energy_alone(cfg, likelihood, obs, logits, cfg.backbone.energy_chunk),
-            "energy_one_pass_s": energy_alone(cfg, likelihood, obs, logits, 0)}
+            "energy_s": energy_alone(cfg, likelihood, obs, logits, cfg.backbone.energy_chunk, factor),
+            "energy_one_pass_s": energy_alone(cfg, likelihood, obs, logits, 0, factor),
+            "energy_torch_s": energy_alone(cfg, likelihood, obs, logits, cfg.backbone.energy_chunk, None)}
 
 
 def step_costs(cfg: DictConfig, bb: Backbone, inputs, batches: list[int], repeats: int) -> dict[str, dict]:
@@ -139,13 +143,15 @@ def step_costs(cfg: DictConfig, bb: Backbone, inputs, batches: list[int], repeat
     return costs
 
 
-def energy_alone(cfg: DictConfig, likelihood, obs, logits: torch.Tensor, chunk: int) -> Callable[[], torch.Tensor]:
+def energy_alone(cfg: DictConfig, likelihood, obs, logits: torch.Tensor, chunk: int,
+                 factor: int | None) -> Callable[[], torch.Tensor]:
     """A call computing the guided step's energy (:func:`ray_energy`, its decoder left out) and
     its gradient on fixed decoded ``logits``: in chunks of ``chunk`` objects as the step computes
     it (``backbone.energy_chunk``: each chunk's grids stay in the CPU's caches), or in one pass
-    over the batch (0). Timed by the bench; both give the same gradient to float rounding."""
+    over the batch (0); with the compiled kernel on the lattice ``factor`` times finer, or the
+    PyTorch path (None). Timed by the bench; all give the same gradient to float rounding."""
     energy = ray_energy(lambda lattice_input: lattice_input, obs, cfg.guidance.lambda_f, cfg.guidance.reduction,
-                        cfg.guidance.terms, likelihood.grid_logits, chunk)
+                        cfg.guidance.terms, likelihood.grid_logits, chunk, factor)
 
     def run() -> torch.Tensor:
         lg = logits.clone().requires_grad_(True)
@@ -368,8 +374,9 @@ def to_markdown(result: dict) -> str:
     kinds = sorted({k for st in result["step"].values() for k in st["guided_op_shares"]})
     chunk = result["energy_chunk"]
     how = f"in chunks of {chunk} objects, as the step computes it" if chunk else "in one pass"
-    lines += ["", f"energy share of a guided step: {result['energy_share']:.3f} (the energy alone {how}; "
-              f"in one pass over the batch: {result['energy_share_one_pass']:.3f})",
+    lines += ["", f"energy share of a guided step: {result['energy_share']:.3f} (the energy alone {how}, "
+              f"{result['energy_kernel']} kernel; in one pass over the batch: {result['energy_share_one_pass']:.3f}; "
+              f"the PyTorch path {how}: {result['energy_share_torch']:.3f})",
               f"ray build (5 views 256x256, {result['rays']['rays']} rays): {result['rays']['build_s']:.3f} s",
               f"score per object: {result['score']['per_object_s']:.2f} s "
               f"({', '.join(f'{k} {v:.2f}' for k, v in result['score']['breakdown'].items())}); "
@@ -413,6 +420,8 @@ def main(cfg: DictConfig) -> None:
     result["energy_share"] = big["energy_s"] / big["guided_s"]
     result["energy_share_one_pass"] = big["energy_one_pass_s"] / big["guided_s"]
     result["energy_chunk"] = cfg.backbone.energy_chunk
+    result["energy_kernel"] = "compiled" if kernel_factor(likelihood, cfg) is not None else "torch"
+    result["energy_share_torch"] = big["energy_torch_s"] / big["guided_s"]
     one = result["step"][str(min(cfg.bench.batches))]
     result["batching_gain"] = (big["guided_s"] / max(cfg.bench.batches)) / one["guided_s"]
     peak = matmul_peak_gflop_per_s()

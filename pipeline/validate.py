@@ -12,6 +12,7 @@ from hydra.errors import InstantiationException
 from hydra.utils import instantiate
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
+from stages.guidance.lattice_kernel import ENERGY_KERNELS, KernelUnavailable, use_kernel
 from stages.guidance.ray_likelihood import REDUCTIONS, TERMS
 
 OBSERVATION_SOURCES = ("rendered", "files")
@@ -108,3 +109,13 @@ def validate(cfg: DictConfig) -> None:
              f"must be one of {OBSERVATION_SOURCES}")
     component(cfg, "method")
     component(cfg, "backbone")
+    _energy_kernel(cfg.backbone.energy_kernel)
+
+
+def _energy_kernel(choice: str) -> None:
+    """Refuse an unknown ``backbone.energy_kernel``, and ``compiled`` where the kernel cannot be built."""
+    _require(choice in ENERGY_KERNELS, "backbone.energy_kernel", choice, f"must be one of {ENERGY_KERNELS}")
+    try:
+        use_kernel(choice)
+    except KernelUnavailable as exc:
+        raise ConfigError(f"backbone.energy_kernel=compiled: {exc} (use auto or torch)") from exc

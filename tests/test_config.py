@@ -101,6 +101,7 @@ def test_unknown_group_option_fails():
                                           ("guidance.fill_enclosure=7", "guidance.fill_enclosure"),
                                           ("guidance.fill_min_views=0", "guidance.fill_min_views"),
                                           ("backbone.energy_chunk=-2", "backbone.energy_chunk"),
+                                          ("backbone.energy_kernel=fast", "backbone.energy_kernel"),
                                           ("sampler.checkpoints=-1", "sampler.checkpoints"),
                                           ("perceptual_reference_mb=-1", "perceptual_reference_mb")])
 def test_bad_values_fail_naming_the_key(override, key):

@@ -6,6 +6,7 @@ device: cpu
 dtype: float32         # float32 | bfloat16 (autocast of the velocity network and decoder; refused without native bf16)
 batch_size: 30         # objects sampled together
 energy_chunk: 8        # objects per decoder + energy pass of a guided step, forward and backward together (0 = the whole batch; docs/benchmarks.md)
+energy_kernel: auto    # auto | compiled | torch: the sub-voxel energy in one compiled pass on CPU (stages/guidance/lattice_kernel.py)
 grid_resolution: 32
 attention_layer: 2     # cross-attention layer read by the MV-SAM3D entropy weighting
 fingerprint: null      # filled in from the weights' content before any work: what cache keys read, never the path

@@ -8,6 +8,7 @@ dtype: float16          # float16 (its checkpoints') | bfloat16 | float32; float
 dinov2_repo: facebookresearch/dinov2   # torch.hub source of the DINOv2 image encoder pipeline.json names
 batch_size: 1
 energy_chunk: 0       # objects per decoder + energy pass of a guided step (0 = the whole batch)
+energy_kernel: auto   # auto | compiled | torch: the compiled energy runs on CPU logits only
 grid_resolution: 64
 attention_layer: 9
 tiny_test_model: false  # tests only: a tiny random instance of the upstream classes (grid 32, 2 layers)

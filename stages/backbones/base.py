@@ -169,6 +169,8 @@ class BackboneSpec(ABC):
         batch_size: objects sampled together (never changes a result).
         energy_chunk: objects per decoder and energy pass of a guided step, each pass's
             forward and backward together (0: the whole batch; equal to float rounding).
+        energy_kernel: ``auto``, ``compiled`` or ``torch``: whether a guided step's energy runs
+            the compiled kernel of stages.guidance.lattice_kernel (equal to float rounding).
         grid_resolution: side of the occupancy grid its decoder outputs.
         attention_layer: cross-attention layer MV-SAM3D's entropy weights read.
         fingerprint: what cache keys read for the weights (filled in before any work from
@@ -180,6 +182,7 @@ class BackboneSpec(ABC):
     device: str = "cpu"
     batch_size: int = 1
     energy_chunk: int = 0
+    energy_kernel: str = "auto"
     grid_resolution: int = 32
     attention_layer: int = 0
     fingerprint: str | None = None

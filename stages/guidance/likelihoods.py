@@ -3,9 +3,11 @@ and a sub-voxel one whose optimum is the ground truth's occupancy.
 
 A likelihood does two things. ``observe`` turns one object's fixed rays into count grids,
 once (the expensive traversal never runs inside the sampling loop). ``grid_logits`` maps
-the decoder's (B, R, R, R) logits onto the grid those counts live on. The energy of a
-batch is then ``ray_nll_terms(likelihood.grid_logits(logits), observations)``, so both
-likelihoods share the batched, sparse energy of :mod:`stages.guidance.ray_likelihood`.
+the decoder's (B, R, R, R) logits onto the grid those counts live on, ``lattice_factor``
+times finer than the decoder's. The energy of a batch is then
+``ray_nll_terms(likelihood.grid_logits(logits), observations)``, so both likelihoods share the
+batched, sparse energy of :mod:`stages.guidance.ray_likelihood` (on CPU, the compiled kernel of
+:mod:`stages.guidance.lattice_kernel` computes the same on ``lattice_factor`` in one pass).
 
 ``VoxelLikelihood`` is the paper's: the voxel holding the observed point is occupied and
 every voxel the segment crosses before it is free (an optional ``free_margin`` shortens
@@ -134,6 +136,11 @@ class VoxelLikelihood:
         return RayObservations.from_counts(obs.hit_counts, obs.free_counts, obs.num_rays,
                                            obs.num_dropped + rays.dropped, obs.num_background)
 
+    @property
+    def lattice_factor(self) -> int:
+        """Cells of the likelihood's grid per voxel side: 1, the decoder's own grid."""
+        return 1
+
     def grid_logits(self, logits: torch.Tensor) -> torch.Tensor:
         """The decoder's logits as they are."""
         return logits
@@ -185,6 +192,11 @@ class SubvoxelLikelihood:
             value = getattr(self, name)
             if not np.isfinite(value) or value < 0:
                 raise ValueError(f"{name} must be finite and >= 0, got {value}")
+
+    @property
+    def lattice_factor(self) -> int:
+        """Cells of the likelihood's lattice per voxel side (``upsample``)."""
+        return self.upsample
 
     def grid_logits(self, logits: torch.Tensor) -> torch.Tensor:
         """(B, R, R, R) logits trilinearly interpolated at the lattice cell centres

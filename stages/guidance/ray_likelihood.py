@@ -555,7 +555,7 @@ def _check_logits(logits: torch.Tensor, resolution: int) -> None:
                          f"observations' resolution {resolution}")
 
 
-def _normalisers(obs: AnyObservations, reduction: str,
+def normalisers(obs: AnyObservations, reduction: str,
                  like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Divisors of the (occupancy, free) sums for a reduction, each broadcastable to (B,)."""
     if reduction not in REDUCTIONS:
@@ -620,7 +620,7 @@ def ray_nll_terms(logits: torch.Tensor, obs: Observations, reduction: str = "sum
     if not isinstance(obs, (RayObservations, BatchedRayObservations)):
         obs = BatchedRayObservations.from_list(list(obs))
     _check_logits(logits, obs.resolution)
-    occ_div, free_div = _normalisers(obs, reduction, logits)
+    occ_div, free_div = normalisers(obs, reduction, logits)
     flat = logits.reshape(logits.shape[0], -1)
     if isinstance(obs, RayObservations):
         values = flat.index_select(1, obs.active_index.to(logits.device))

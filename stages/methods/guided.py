@@ -17,7 +17,8 @@ from typing import Callable
 
 import torch
 
-from stages.guidance.ray_likelihood import observation_rows, ray_nll_terms
+from stages.guidance.lattice_kernel import applies, lattice_energy
+from stages.guidance.ray_likelihood import normalisers, observation_rows, ray_nll_terms
 from stages.backbones.base import Latent
 from stages.methods.sampler import VelocityFn, clean_estimate
 
@@ -72,7 +73,7 @@ class GuidanceTrace:
 
 def ray_energy(decode: Callable[[torch.Tensor], torch.Tensor], obs, lambda_f: float, reduction: str,
                terms: str, grid_logits: Callable[[torch.Tensor], torch.Tensor] = lambda logits: logits,
-               chunk: int = 0) -> EnergyFn:
+               chunk: int = 0, kernel_factor: int | None = None) -> EnergyFn:
     """J(x1) = occupancy + lambda_f * free-space term of ray_nll on the decoded logits (per
     sample), read on the likelihood's grid (``grid_logits``: the decoder's own grid by default).
 
@@ -81,9 +82,24 @@ def ray_energy(decode: Callable[[torch.Tensor], torch.Tensor], obs, lambda_f: fl
     gradient reaches the caller through one autograd node (:class:`_ChunkedEnergy`): a guided
     step at batch 30 was 10-25 % faster in chunks of 8 than in one pass on a 2-core CPU
     (docs/benchmarks.md), with values and gradients equal to float rounding. 0: one pass.
+    ``kernel_factor`` s (``grid_logits`` being the trilinear lattice s times finer, s = 1 the
+    grid itself) computes the energy with the compiled kernel of
+    :mod:`stages.guidance.lattice_kernel` wherever it applies (equal to float rounding); None:
+    always the PyTorch path.
     """
+    occ_weight = 1.0 if terms in ("both", "occupancy") else 0.0
+    free_weight = lambda_f if terms in ("both", "free") else 0.0
+
+    def compiled(logits: torch.Tensor, part) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        occ_div, free_div = normalisers(part, reduction, logits)
+        total, occ, free = lattice_energy(logits, kernel_factor, part, occ_weight / occ_div, free_weight / free_div)
+        return total, {"occupancy": occ / occ_div, "free": free / free_div}
+
     def whole(x1: torch.Tensor, part) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        parts = ray_nll_terms(grid_logits(decode(x1)), part, reduction=reduction)
+        logits = decode(x1)
+        if kernel_factor is not None and applies(logits, part):
+            return compiled(logits, part)
+        parts = ray_nll_terms(grid_logits(logits), part, reduction=reduction)
         occ, free = parts["occupancy"], parts["free"]
         total = {"occupancy": occ, "free": lambda_f * free, "both": occ + lambda_f * free}[terms]
         return total, {"occupancy": occ.detach(), "free": free.detach()}

@@ -10,6 +10,7 @@ from omegaconf import DictConfig
 from tqdm import tqdm
 
 from stages.backbones.base import Backbone, time_grid
+from stages.guidance.lattice_kernel import use_kernel
 from stages.guidance.likelihoods import Rays
 from stages.guidance.ray_likelihood import BatchedRayObservations
 from stages.inputs import ObjectInputs
@@ -69,7 +70,13 @@ def energy_of(backbone: Backbone, objects: list[ObjectInputs], cfg: DictConfig) 
     g = cfg.guidance
     likelihood = likelihood_of(g)
     return ray_energy(backbone.decode_logits, observe(likelihood, objects, backbone), g.lambda_f, g.reduction,
-                      g.terms, likelihood.grid_logits, cfg.backbone.energy_chunk)
+                      g.terms, likelihood.grid_logits, cfg.backbone.energy_chunk, kernel_factor(likelihood, cfg))
+
+
+def kernel_factor(likelihood, cfg: DictConfig) -> int | None:
+    """The likelihood's lattice factor where ``backbone.energy_kernel`` runs the compiled energy
+    kernel on this machine, else None (the PyTorch path)."""
+    return likelihood.lattice_factor if use_kernel(cfg.backbone.energy_kernel) else None
 
 
 class Guided:

@@ -146,15 +146,15 @@ class CrossAttention(nn.Module):
         self.heads = heads
         self.q, self.kv, self.out = nn.Linear(width, width), nn.Linear(width, 2 * width), nn.Linear(width, width)
 
-    def forward(self, x: torch.Tensor, ctx: torch.Tensor, want_weights: bool,
-                memo: "Conditioning | None" = None) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Attention of tokens x to the context tokens; the context's keys and values are taken
-        from ``memo`` (the conditioning they belong to, which keeps them across sampling steps)."""
+    def forward(self, x: torch.Tensor, cond: "Conditioning",
+                want_weights: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Attention of tokens x to the conditioning's image tokens, whose keys and values the
+        conditioning keeps across sampling steps (:meth:`Conditioning.cached`)."""
         B, N, W = x.shape
         h = self.heads
         q = self.q(x).view(B, N, h, W // h).transpose(1, 2)
-        kv = memo.cached(self, lambda: self.kv(ctx)) if memo is not None else self.kv(ctx)
-        k, v = kv.view(B, ctx.shape[1], 2, h, W // h).permute(2, 0, 3, 1, 4)
+        kv = cond.cached(self, lambda: self.kv(cond.tokens))
+        k, v = kv.view(B, cond.tokens.shape[1], 2, h, W // h).permute(2, 0, 3, 1, 4)
         if not want_weights:
             y = F.scaled_dot_product_attention(q, k, v)
             return self.out(y.transpose(1, 2).reshape(B, N, W)), None
@@ -212,11 +212,11 @@ class DiTBlock(nn.Module):
         nn.init.zeros_(self.ada[1].weight)
         nn.init.zeros_(self.ada[1].bias)
 
-    def forward(self, x, c, ctx, want_weights: bool, memo: "Conditioning | None" = None):
+    def forward(self, x, c, cond: "Conditioning", want_weights: bool):
         s1, b1, g1, s2, b2, g2 = self.ada(c)[:, None].chunk(6, dim=-1)
         h = self.norm1(x) * (1 + s1) + b1
         x = x + g1 * self.attn(h, h, h, need_weights=False)[0]
-        y, weights = self.cross(self.norm2(x), ctx, want_weights, memo)
+        y, weights = self.cross(self.norm2(x), cond, want_weights)
         x = x + y
         h = self.norm3(x) * (1 + s2) + b2
         return x + g2 * token_mlp(self.mlp, h), weights
@@ -351,7 +351,7 @@ class FlowDiT(nn.Module):
         c = self.t_mlp(timestep_embedding(t * 1000.0, self.cfg.width)) + self.g_mlp(cond.glob)
         weights = []
         for block in self.blocks:
-            h, w = block(h, c, cond.tokens, want_weights, cond)
+            h, w = block(h, c, cond, want_weights)
             weights.append(w)
         shift, scale = self.ada_out(c)[:, None].chunk(2, dim=-1)
         out = self.unpatchify(self.out(self.norm_out(h) * (1 + scale) + shift))
