@@ -106,8 +106,8 @@ def _loaded() -> tuple[ctypes.CDLL | None, str]:
 def _build_and_load() -> ctypes.CDLL:
     compiler, reasons = _compiler(), []
     for flags, libraries in _flag_sets():
-        path = _library_path(compiler, flags + libraries)
         try:
+            path = _library_path(compiler, flags + libraries)
             if not path.exists():
                 _build(compiler, flags, libraries, path)
             lib = ctypes.CDLL(str(path))

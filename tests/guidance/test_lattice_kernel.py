@@ -111,18 +111,19 @@ def test_sparse_observations_take_the_pytorch_path() -> None:
     assert lattice_kernel.applies(torch.zeros(1, 8, 8, 8), _dense(1, 8, 2, 4, 0))
 
 
-def test_the_choice_of_kernel(monkeypatch, tmp_path) -> None:
-    """``torch`` never builds; an unknown name is refused; without a working compiler
-    ``compiled`` raises the reason and ``auto`` falls back."""
+@pytest.mark.parametrize("compiler,reason", [("/bin/false", "failed"), ("/nonexistent/cc", "nonexistent")])
+def test_the_choice_of_kernel(monkeypatch, tmp_path, compiler: str, reason: str) -> None:
+    """``torch`` never builds; an unknown name is refused; with a compiler that fails or does
+    not exist ``compiled`` raises the reason and ``auto`` falls back."""
     assert use_kernel("torch") is False
     with pytest.raises(ValueError, match="energy_kernel"):
         use_kernel("fast")
     assert use_kernel("compiled") is True
-    monkeypatch.setenv("CC", "/bin/false")
+    monkeypatch.setenv("CC", compiler)
     monkeypatch.setenv("OBSGUIDE_KERNEL_DIR", str(tmp_path))
     lattice_kernel._loaded.cache_clear()
     try:
-        with pytest.raises(KernelUnavailable, match="failed"):
+        with pytest.raises(KernelUnavailable, match=reason):
             use_kernel("compiled")
         assert use_kernel("auto") is False
         assert list(tmp_path.iterdir()) == []
