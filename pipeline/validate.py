@@ -109,13 +109,13 @@ def validate(cfg: DictConfig) -> None:
              f"must be one of {OBSERVATION_SOURCES}")
     component(cfg, "method")
     component(cfg, "backbone")
-    _energy_kernel(cfg.backbone.energy_kernel)
+    _energy_kernel(cfg.backbone.energy_kernel, cfg.backbone.device)
 
 
-def _energy_kernel(choice: str) -> None:
-    """Refuse an unknown ``backbone.energy_kernel``, and ``compiled`` where the kernel cannot be built."""
+def _energy_kernel(choice: str, device: str) -> None:
+    """Refuse an unknown ``backbone.energy_kernel``, and ``compiled`` where the kernel cannot run."""
     _require(choice in ENERGY_KERNELS, "backbone.energy_kernel", choice, f"must be one of {ENERGY_KERNELS}")
     try:
-        use_kernel(choice)
+        use_kernel(choice, device)
     except KernelUnavailable as exc:
         raise ConfigError(f"backbone.energy_kernel=compiled: {exc} (use auto or torch)") from exc

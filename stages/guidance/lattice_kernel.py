@@ -192,12 +192,16 @@ def lattice_energy(logits: torch.Tensor, factor: int, obs: BatchedRayObservation
     return LatticeEnergy.apply(logits, factor, obs, w_occ, w_free)
 
 
-def use_kernel(choice: str) -> bool:
-    """Whether ``backbone.energy_kernel`` = choice runs the compiled kernel on this machine:
-    ``compiled`` raises KernelUnavailable when it cannot; ``auto`` says once why it falls back."""
+def use_kernel(choice: str, device: str = "cpu") -> bool:
+    """Whether ``backbone.energy_kernel`` = choice runs the compiled kernel for a backbone on
+    ``device``: never off the CPU (nothing is built there); ``compiled`` raises
+    KernelUnavailable when it cannot run; ``auto`` says once why it falls back."""
     if choice not in ENERGY_KERNELS:
         raise ValueError(f"energy_kernel must be one of {ENERGY_KERNELS}, got {choice!r}")
-    if choice == "torch":
+    on_cpu = torch.device(device).type == "cpu"
+    if choice == "compiled" and not on_cpu:
+        raise KernelUnavailable(f"the compiled kernel runs on CPU logits only, and the backbone runs on {device}")
+    if choice == "torch" or not on_cpu:
         return False
     if choice == "compiled":
         load_library()

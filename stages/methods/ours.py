@@ -76,7 +76,7 @@ def energy_of(backbone: Backbone, objects: list[ObjectInputs], cfg: DictConfig) 
 def kernel_factor(likelihood, cfg: DictConfig) -> int | None:
     """The likelihood's lattice factor where ``backbone.energy_kernel`` runs the compiled energy
     kernel on this machine, else None (the PyTorch path)."""
-    return likelihood.lattice_factor if use_kernel(cfg.backbone.energy_kernel) else None
+    return likelihood.lattice_factor if use_kernel(cfg.backbone.energy_kernel, cfg.backbone.device) else None
 
 
 class Guided:

@@ -146,3 +146,18 @@ def test_the_library_is_built_once_into_the_kernel_folder(monkeypatch, tmp_path)
     finally:
         monkeypatch.undo()
         lattice_kernel._loaded.cache_clear()
+
+
+def test_off_the_cpu_nothing_is_built(monkeypatch, tmp_path) -> None:
+    """A backbone on CUDA never builds the kernel under ``auto`` and refuses ``compiled``."""
+    monkeypatch.setenv("CC", "/bin/false")
+    monkeypatch.setenv("OBSGUIDE_KERNEL_DIR", str(tmp_path))
+    lattice_kernel._loaded.cache_clear()
+    try:
+        assert use_kernel("auto", "cuda") is False
+        with pytest.raises(KernelUnavailable, match="CPU"):
+            use_kernel("compiled", "cuda:0")
+        assert list(tmp_path.iterdir()) == [] and lattice_kernel._loaded.cache_info().misses == 0
+    finally:
+        monkeypatch.undo()
+        lattice_kernel._loaded.cache_clear()
