@@ -121,11 +121,8 @@ def _build_and_load() -> ctypes.CDLL:
 
 def kernel_status() -> str | None:
     """None when the compiled kernel loads, else the reason it does not."""
-    try:
-        load_library()
-    except KernelUnavailable as exc:
-        return str(exc)
-    return None
+    lib, reason = _loaded()
+    return None if lib is not None else reason
 
 
 def applies(logits: torch.Tensor, obs) -> bool:
