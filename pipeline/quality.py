@@ -10,7 +10,8 @@ configured dataset, observability level and method (any override applies):
   decoder can represent at best); ``vae_iou`` is its IoU;
 - observed: the observed points voxelised, no model at all;
 - prior and ours (the configured method), scored by the pipeline itself (same objects, noise);
-- shuffled: the prior conditioned on another object's image (the image must matter);
+- shuffled: the prior conditioned on another object's image (the image must matter; one sample
+  per object, also under an ensemble);
 - gt_violation_rate: the fraction of observed rays on which the ground truth's occupancy grid
   contradicts the configured likelihood, and the same for every likelihood of the guidance
   group (``gt_violation_rate_by_likelihood``);
@@ -21,7 +22,12 @@ configured dataset, observability level and method (any override applies):
   ground truth's at the same resolution (``ratio``: its voxels over the truth's; ``missed``
   and ``extra``: the truth's voxels it leaves empty and its voxels outside the truth, as
   fractions of the truth's). CD normalises both shapes to the unit box, so a shape eroded or
-  dilated all round scores almost as well as the truth; these say which way a shape errs.
+  dilated all round scores almost as well as the truth; these say which way a shape errs;
+- prior_uncertainty / ours_uncertainty: the voxels whose occupancy probability lies in (0.1,
+  0.9) (for an ensemble, ``sampler.ensemble``, where its members disagree; for one sample the
+  decoder's soft band at the surface): ``share`` (of the truth's voxels), ``errors_flagged``
+  (the fraction of the shape's wrong voxels among them), ``uncertain_wrong`` (the fraction of
+  them that are wrong).
 """
 from __future__ import annotations
 
@@ -39,7 +45,7 @@ from pipeline.cache import write_report
 from pipeline.experiment import Experiment
 from pipeline.graph import BASELINE_PREFIX, METHOD_PREFIX, OBSERVATIONS, RENDER, method_config
 from pipeline.summary import labelled_grid
-from stages.align_score import volume_terms, voxel_iou
+from stages.align_score import uncertainty_terms, volume_terms, voxel_iou
 from stages.datasets.meshing import load_mesh, occupancy_grid
 from stages.decode import logits_to_mesh
 from stages.guidance.likelihoods import occupancy_logits
@@ -101,6 +107,8 @@ def reference_rows(experiment: Experiment) -> list[dict]:
         row["ours_energy_per_ray"] = _energy(likelihood, torch.from_numpy(decoded.logits), obs)
         for name, logits in (("ceiling", ceiling), ("prior", prior_decoded.logits), ("ours", decoded.logits)):
             row[f"{name}_volume"] = volume_terms(logits, gt.numpy(), cfg.decode.threshold)
+        for name, logits in (("prior", prior_decoded.logits), ("ours", decoded.logits)):
+            row[f"{name}_uncertainty"] = uncertainty_terms(logits, gt.numpy(), cfg.decode.threshold)
         rows.append(row)
     return rows
 
@@ -136,7 +144,8 @@ def summarise(cfg: DictConfig, outcome, refs: list[dict], shuffled: list[float])
     ours, prior = outcome.rows, outcome.prior_rows
     result = {"objects": len(ours), "dataset": cfg.dataset.name, "base_seed": cfg.dataset.base_seed,
               "observability": cfg.observability.name, "method": cfg.method.name, "likelihood": cfg.guidance.likelihood,
-              "sampler_steps": cfg.sampler.steps, "cfg_strength": cfg.sampler.cfg_strength,
+              "sampler_steps": cfg.sampler.steps, "sampler_ensemble": cfg.sampler.ensemble,
+              "cfg_strength": cfg.sampler.cfg_strength,
               "vae_iou": _mean(refs, "ceiling_iou"), "ceiling_cd": _mean(refs, "ceiling_cd"),
               "ceiling_iou": _mean(refs, "ceiling_iou"), "observed_cd": _mean(refs, "observed_cd"),
               "observed_iou": _mean(refs, "observed_iou"), "prior_cd": _mean(prior, "cd"), "prior_iou": _mean(prior, "iou"),
@@ -146,7 +155,8 @@ def summarise(cfg: DictConfig, outcome, refs: list[dict], shuffled: list[float])
               "gt_violation_rate_by_likelihood": _mean_parts(refs, "gt_violation_rate_by_likelihood"),
               "gt_energy_per_ray": _mean_parts(refs, "gt_energy_per_ray"),
               "ours_energy_per_ray": _mean_parts(refs, "ours_energy_per_ray"),
-              **{f"{row}_volume": _mean_parts(refs, f"{row}_volume") for row in ("ceiling", "prior", "ours")}}
+              **{f"{row}_volume": _mean_parts(refs, f"{row}_volume") for row in ("ceiling", "prior", "ours")},
+              **{f"{row}_uncertainty": _mean_parts(refs, f"{row}_uncertainty") for row in ("prior", "ours")}}
     result["cd_ratio_prior_over_shuffled"] = result["prior_cd"] / result["shuffled_cd"]
     result["ours_over_ceiling_cd"] = result["ours_cd"] / result["ceiling_cd"]
     result["ours_over_observed_cd"] = result["ours_cd"] / result["observed_cd"]
@@ -160,7 +170,9 @@ def summarise(cfg: DictConfig, outcome, refs: list[dict], shuffled: list[float])
 def to_markdown(r: dict) -> str:
     """The reference rows as a Markdown table, then the likelihood's consistency with the truth."""
     head = (f"{r['objects']} objects of {r['dataset']} (base_seed {r['base_seed']}), {r['observability']} observability, "
-            f"method {r['method']}, likelihood {r['likelihood']}, {r['sampler_steps']} steps\n\n")
+            f"method {r['method']}, likelihood {r['likelihood']}, {r['sampler_steps']} steps"
+            + (f", ensembles of {r['sampler_ensemble']} samples (prior and {r['method']} alike)"
+               if r.get("sampler_ensemble", 1) > 1 else "") + "\n\n")
     rows = [("latent ceiling (GT encoded and decoded)", r["ceiling_cd"], r["ceiling_iou"]),
             ("observed points voxelised", r["observed_cd"], r["observed_iou"]),
             ("prior", r["prior_cd"], r["prior_iou"]), (f"{r['method']}", r["ours_cd"], r["ours_iou"])]
@@ -178,6 +190,9 @@ def to_markdown(r: dict) -> str:
             f"CD normalises scale away and cannot see this): ceiling {_volume_text(r['ceiling_volume'])}, "
             f"prior {_volume_text(r['prior_volume'])}, "
             f"{r['method']} {_volume_text(r['ours_volume'])}\n"
+            f"- uncertain voxels, occupancy probability in (0.1, 0.9) ({_uncertain_source(r)}; their share of the "
+            f"truth's voxels / of the shape's wrong voxels among them / wrong among them): "
+            f"prior {_uncertainty_text(r['prior_uncertainty'])}, {r['method']} {_uncertainty_text(r['ours_uncertainty'])}\n"
             f"- VAE IoU {r['vae_iou']:.3f}; prior CD / shuffled-image CD {r['cd_ratio_prior_over_shuffled']:.3f} "
             f"(shuffled CD {r['shuffled_cd']:.2f})\n")
 
@@ -186,14 +201,26 @@ def _volume_text(volume: dict[str, float]) -> str:
     return f"{volume['ratio']:.3f} ({volume['missed']:.3f} / {volume['extra']:.3f})"
 
 
+def _uncertain_source(r: dict) -> str:
+    if r.get("sampler_ensemble", 1) > 1:
+        return f"where the {r['sampler_ensemble']} members disagree, and the decoder's soft band"
+    return "one sample: the decoder's soft band at the surface"
+
+
+def _uncertainty_text(terms: dict[str, float]) -> str:
+    return f"{terms['share']:.3f} / {terms['errors_flagged']:.3f} / {terms['uncertain_wrong']:.3f}"
+
+
 def named_stem(cfg: DictConfig) -> str:
     """The kept copy's name: dataset and level, then the object stream and the benchmark seed
-    where they are not 0, so validation runs and other seeds never overwrite the evaluation's."""
+    where they are not 0 and the ensemble's size where it is above 1, so validation runs, other
+    seeds and ensembles never overwrite the evaluation's."""
     stem = f"quality_{cfg.dataset.name}_{cfg.observability.name}"
     base_seed = OmegaConf.select(cfg, "dataset.base_seed", default=0)
     if base_seed:
         stem += f"_base{base_seed}"
-    return stem + (f"_seed{cfg.seed}" if cfg.seed else "")
+    stem += f"_seed{cfg.seed}" if cfg.seed else ""
+    return stem + (f"_ensemble{cfg.sampler.ensemble}" if cfg.sampler.ensemble > 1 else "")
 
 
 @hydra.main(config_path="../conf", config_name="config", version_base="1.3")

@@ -20,7 +20,7 @@ MIN_INTEGERS = (("sampler.steps", 1), ("backbone.batch_size", 1), ("score.num_po
                 ("observability.num_views", 1), ("render.max_views", 1), ("render.pixel_stride", 1),
                 ("render.novel_views", 1), ("decode.upsample", 1), ("seed", 0), ("threads", 1),
                 ("guidance.fill_enclosure", 0), ("guidance.fill_min_views", 1),
-                ("backbone.energy_chunk", 0), ("sampler.checkpoints", 0))
+                ("backbone.energy_chunk", 0), ("sampler.checkpoints", 0), ("sampler.ensemble", 1))
 NON_NEGATIVE = ("guidance.lambda_g", "guidance.lambda_f", "guidance.lambda_v", "sampler.cfg_strength",
                 "render.depth_noise", "guidance.posterior_max", "guidance.fill_hidden", "perceptual_reference_mb")
 

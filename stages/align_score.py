@@ -54,6 +54,28 @@ def volume_terms(logits: np.ndarray, gt: np.ndarray, threshold: float) -> dict[s
             "extra": float((pred & ~truth).sum() / count)}
 
 
+UNCERTAIN_BAND = (0.1, 0.9)
+"""Occupancy probabilities inside this band are uncertain: for one sample the decoder's soft band
+at its surface, for an ensemble (``sampler.ensemble``) also the voxels its members disagree on."""
+
+
+def uncertainty_terms(logits: np.ndarray, gt: np.ndarray, threshold: float,
+                      band: tuple[float, float] = UNCERTAIN_BAND) -> dict[str, float]:
+    """Whether a shape's uncertain voxels (occupancy probability strictly inside ``band``) are
+    where it is wrong (occupied at logit > ``threshold`` where the truth ``gt`` is empty, or the
+    reverse): ``share``, the uncertain voxels as a fraction of the truth's; ``errors_flagged``,
+    the fraction of its wrong voxels that are uncertain; ``uncertain_wrong``, the fraction of
+    the uncertain voxels that are wrong. Says whether an ensemble's disagreement is a usable
+    map of where to look again."""
+    probability = 1.0 / (1.0 + np.exp(-logits.astype(np.float64)))
+    uncertain = (probability > band[0]) & (probability < band[1])
+    wrong = (logits > threshold) != gt.astype(bool)
+    flagged = int((wrong & uncertain).sum())
+    return {"share": float(uncertain.sum() / max(int(gt.astype(bool).sum()), 1)),
+            "errors_flagged": float(flagged / max(int(wrong.sum()), 1)),
+            "uncertain_wrong": float(flagged / max(int(uncertain.sum()), 1))}
+
+
 def perceptual_metric(ctx):
     """The configured perceptual metric, built once per context; it keeps the ground truth's
     features for views scored again in the process within ``perceptual_reference_mb`` (memory,

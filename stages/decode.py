@@ -7,7 +7,8 @@ from the seen free space and bounded by the sample's own occupancy in at least
 `guidance.fill_enclosure` of the six axis directions, when the rays come from at least
 `guidance.fill_min_views` camera centres; `guidance.fill_closed` also fills the free space the
 sample seals off completely and no ray saw, at any number of views. The rays are those the sample
-was guided by (its key, upstream of this one, holds what fixes them).
+was guided by (its key, upstream of this one, holds what fixes them). An ensemble's members
+(`sampler.ensemble`) are decoded one by one and their occupancy probabilities averaged first.
 
 Appearance for the embedded backbone: each vertex takes the colour of the first
 conditioning view that sees it (projection with a depth test against the predicted
@@ -40,6 +41,7 @@ from stages.seeding import noise_seed
 
 BASE_READS = ("decode", "backbone.name", "backbone.fingerprint")
 FILL_FILE = "hidden_fill.json"
+MEAN_PROBABILITY_EPS = 1e-6
 FILL_READS = ("guidance.fill_hidden", "guidance.fill_enclosure", "guidance.fill_min_views")
 
 
@@ -116,9 +118,7 @@ def colour_from_views(mesh: trimesh.Trimesh, rgbs: list[np.ndarray], cameras: li
 def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
     """Decode the batch's latents, mesh each one and colour it from the views that conditioned it."""
     cfg, backbone = ctx.cfg, ctx.backbone
-    latents = torch.from_numpy(np.stack([s.latent for s in upstream["sample"]]))
-    with torch.no_grad():
-        logits = backbone.decode_logits(latents.to(backbone.device)).cpu().numpy()
+    logits = decoded_logits(backbone, upstream["sample"])
     views_list = upstream["render_observations"]
     if fills_hidden(cfg):
         logits = np.stack([_filled(cfg, spec, views, lg, out) for spec, views, lg, out
@@ -127,6 +127,26 @@ def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
         used = range(sample.views_used)
         write_entry(out, lg, cfg.decode.threshold, cfg.decode.upsample, [views.rgb[i] for i in used],
                     [views.cameras[i] for i in used])
+
+
+def decoded_logits(backbone, samples: list) -> np.ndarray:
+    """The batch's occupancy logits (B, R, R, R): each sample's decoded logits, or for an ensemble
+    (``sampler.ensemble``) the logits of its members' mean occupancy probability."""
+    stacked = np.stack([sample.latents for sample in samples])
+    with torch.no_grad():
+        members = [backbone.decode_logits(torch.from_numpy(np.ascontiguousarray(stacked[:, k])).to(backbone.device)).cpu()
+                   for k in range(stacked.shape[1])]
+    return mean_occupancy_logits(torch.stack(members)).numpy()
+
+
+def mean_occupancy_logits(member_logits: torch.Tensor) -> torch.Tensor:
+    """Logits of the mean occupancy probability over the first axis (K, ...): the ensemble's
+    per-voxel posterior occupancy, whose 0.5 level is the surface most members agree on; one
+    member is returned as it is. Probabilities are clamped to [1e-6, 1 - 1e-6] (logits +-13.8)."""
+    if len(member_logits) == 1:
+        return member_logits[0]
+    mean = torch.sigmoid(member_logits.double()).mean(0)
+    return torch.logit(mean.clamp(MEAN_PROBABILITY_EPS, 1 - MEAN_PROBABILITY_EPS)).to(member_logits.dtype)
 
 
 def _filled(cfg: DictConfig, spec, views, logits: np.ndarray, out: Path) -> np.ndarray:

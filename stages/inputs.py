@@ -2,7 +2,7 @@
 (simulated from the rendered depth, or the user's own files) and its seeded initial noise."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -57,6 +57,14 @@ def object_inputs(cfg: DictConfig, object_id: str, views, backbone, num_views: i
                         cameras=[views.cameras[i] for i in keep],
                         rays=level_rays(cfg, object_id, views, seed) if with_rays else None,
                         noise=object_noise(backbone, seed), observations=observations)
+
+
+def member_inputs(inputs: ObjectInputs, backbone, seed: int, object_id: str, member: int) -> ObjectInputs:
+    """The object's inputs with the noise of ensemble member ``member`` (``sampler.ensemble``): the
+    views, rays and observations stay the object's; member 0 is the inputs themselves."""
+    if member == 0:
+        return inputs
+    return replace(inputs, noise=object_noise(backbone, noise_seed(seed, object_id, member)))
 
 
 def object_noise(backbone, seed: int) -> torch.Tensor:

@@ -21,6 +21,11 @@ def object_rng(seed: int, object_id: str, purpose: str) -> np.random.Generator:
     return np.random.default_rng(object_seed(seed, object_id, purpose))
 
 
-def noise_seed(seed: int, object_id: str) -> int:
-    """The torch seed of an object's initial sampling noise (shared by every method: paired comparisons)."""
-    return object_seed(seed, object_id, "noise", num_bytes=4)
+def noise_seed(seed: int, object_id: str, member: int = 0) -> int:
+    """The torch seed of an object's initial sampling noise (shared by every method: paired comparisons).
+
+    ``member`` > 0 draws the noise of an ensemble's further samples (``sampler.ensemble``), each
+    from its own stream; member 0 is the single sample's noise, so an ensemble extends it."""
+    if member < 0:
+        raise ValueError(f"an ensemble member is numbered from 0, got {member}")
+    return object_seed(seed, object_id, "noise" if member == 0 else f"noise:{member}", num_bytes=4)

@@ -103,6 +103,8 @@ def test_unknown_group_option_fails():
                                           ("backbone.energy_chunk=-2", "backbone.energy_chunk"),
                                           ("backbone.energy_kernel=fast", "backbone.energy_kernel"),
                                           ("sampler.checkpoints=-1", "sampler.checkpoints"),
+                                          ("sampler.ensemble=0", "sampler.ensemble"),
+                                          ("sampler.ensemble=1.5", "sampler.ensemble"),
                                           ("perceptual_reference_mb=-1", "perceptual_reference_mb")])
 def test_bad_values_fail_naming_the_key(override, key):
     cfg = compose_config([override])

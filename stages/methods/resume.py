@@ -32,6 +32,8 @@ SCHEDULE_READS = ("guidance.lambda_g", "guidance.schedule", "guidance.schedules"
 """Reads that reach the trajectory only through the step weights (which the digest holds instead)."""
 AFTER_LOOP_READS = ("guidance.final_steps", "guidance.final_lr")
 """Reads of the final projection, which runs after the last checkpoint."""
+ENSEMBLE_READS = ("sampler.ensemble",)
+"""The ensemble's size: each member's trajectory is its own, named by its entry (its noise)."""
 SHARED_FIELDS = ("t", "weight")
 PER_OBJECT_FIELDS = ("energy", "occupancy", "free", "grad_norm", "velocity_norm", "fallback")
 
@@ -80,7 +82,7 @@ class TrajectoryCheckpoints:
 
     def _digest(self, b: int, step: int) -> str:
         partial = {"trajectory_step": step, "weights": self.weights[:step]}
-        return self.where.store.digest(self.where.entries[b], SCHEDULE_READS + AFTER_LOOP_READS, partial)
+        return self.where.store.digest(self.where.entries[b], SCHEDULE_READS + AFTER_LOOP_READS + ENSEMBLE_READS, partial)
 
     def _folders(self, step: int) -> list[Path] | None:
         folders = [self.where.store.find(self._digest(b, step)) for b in range(len(self.where.entries))]

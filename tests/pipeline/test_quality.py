@@ -13,11 +13,14 @@ from tests.conftest import compose_config, run_pipeline
 
 @pytest.fixture(scope="module")
 def quality_store(tmp_path_factory):
-    """A debug quality run (2 objects, 4 steps, five views); its outputs folder and quality.json."""
+    """A debug quality run (2 objects, 4 steps, five views, ensembles of two samples); its outputs
+    folder and quality.json."""
     store = tmp_path_factory.mktemp("quality")
-    proc = run_pipeline(["debug=default", "observability=high", "tracking.enabled=false"], store, module="pipeline.quality")
+    proc = run_pipeline(["debug=default", "observability=high", "tracking.enabled=false", "sampler.ensemble=2"], store,
+                        module="pipeline.quality")
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "latent ceiling" in proc.stdout
+    assert "latent ceiling" in proc.stdout and "ensembles of 2 samples" in proc.stdout
+    assert "where the 2 members disagree" in proc.stdout
     return store, json.loads((store / "quality" / "quality.json").read_text())
 
 
@@ -25,17 +28,20 @@ def test_quality_writes_every_reference_row(quality_store):
     store, result = quality_store
     for key in ("ceiling_cd", "ceiling_iou", "observed_cd", "observed_iou", "prior_cd", "prior_iou", "ours_cd",
                 "ours_iou", "gt_violation_rate", "gt_energy_per_ray", "ours_energy_per_ray", "shuffled_cd",
-                "ceiling_volume", "prior_volume", "ours_volume"):
+                "ceiling_volume", "prior_volume", "ours_volume", "prior_uncertainty", "ours_uncertainty"):
         assert key in result, key
     for row in result["per_object"]:
         volume = row["ours_volume"]
         assert volume["ratio"] == pytest.approx(1 - volume["missed"] + volume["extra"])
+        assert all(0.0 <= value <= 1.0 for key in ("errors_flagged", "uncertain_wrong")
+                   for value in (row["ours_uncertainty"][key], row["prior_uncertainty"][key]))
     assert set(result["gt_energy_per_ray"]) >= {"occupancy", "free"}
     assert result["objects"] == 2 and len(result["per_object"]) == 2
     assert result["ceiling_iou"] > result["prior_iou"] and result["ceiling_cd"] < result["prior_cd"]
     assert 0.0 <= result["gt_violation_rate"] <= 1.0
     assert result["ours_over_ceiling_cd"] == pytest.approx(result["ours_cd"] / result["ceiling_cd"])
-    assert (store / "quality" / f"quality_{result['dataset']}_high.md").is_file()
+    assert result["sampler_ensemble"] == 2
+    assert (store / "quality" / f"quality_{result['dataset']}_high_ensemble2.md").is_file()
     assert (store / "quality" / "prior_sheet.png").is_file()
 
 
@@ -49,7 +55,8 @@ def test_reported_energies_equal_a_fresh_count(quality_store):
     from stages.seeding import noise_seed
 
     store, result = quality_store
-    cfg = compose_config(["debug=default", "observability=high", "tracking.enabled=false", f"paths.outputs={store}"])
+    cfg = compose_config(["debug=default", "observability=high", "tracking.enabled=false", "sampler.ensemble=2",
+                          f"paths.outputs={store}"])
     cfg.summary.prior_baseline = True
     experiment = Experiment(cfg, progress=False)
     assert all(n == 0 for n in experiment.run().computed.values()), "the quality run's entries are reused"
@@ -77,9 +84,28 @@ def test_volume_terms_say_which_way_a_shape_errs():
     assert volume_terms(shifted, truth, 6.0)["ratio"] == 0.0, "the threshold decides what is occupied"
 
 
+def test_uncertain_voxels_are_where_an_ensembles_members_disagree():
+    from stages.align_score import uncertainty_terms
+    from stages.decode import mean_occupancy_logits
+
+    truth = np.zeros((8, 8, 8), dtype=bool)
+    truth[2:6, 2:6, 2:6] = True                         # 64 voxels
+    right = np.where(truth, 5.0, -6.0)
+    shifted = np.full((8, 8, 8), -6.0)
+    shifted[3:7, 2:6, 2:6] = 5.0                        # the cube one voxel along x: 16 voxels each side differ
+    assert uncertainty_terms(right, truth, 0.0) == {"share": 0.0, "errors_flagged": 0.0, "uncertain_wrong": 0.0}
+    confident = uncertainty_terms(shifted, truth, 0.0)
+    assert confident["share"] == 0.0 and confident["errors_flagged"] == 0.0, "a sharp wrong shape flags nothing"
+    mean = mean_occupancy_logits(torch.from_numpy(np.stack([right, shifted]))).numpy()
+    assert (mean > 0).sum() == 48, "voxels one member of two holds stay empty (mean probability just below 0.5)"
+    terms = uncertainty_terms(mean, truth, 0.0)
+    assert terms == pytest.approx({"share": 32 / 64, "errors_flagged": 1.0, "uncertain_wrong": 16 / 32})
+
+
 def test_copies_of_validation_runs_and_other_seeds_keep_their_own_names():
     from pipeline.quality import named_stem
 
     assert named_stem(compose_config()) == "quality_synthetic30_high"
     assert named_stem(compose_config(["observability=low", "dataset.base_seed=1"])) == "quality_synthetic30_low_base1"
     assert named_stem(compose_config(["seed=2"])) == "quality_synthetic30_high_seed2"
+    assert named_stem(compose_config(["seed=2", "sampler=ensemble"])) == "quality_synthetic30_high_seed2_ensemble4"
