@@ -12,6 +12,8 @@ capture_result entry's files are published into `out` (default
     report.json          depth residual, silhouette IoU, coverage (pooled over the views, and per view),
                          object_to_camera, object_to_world, up and its source, the method and sampling
                          settings, the input's drop counts
+    uncertain.ply        with an ensemble (sampler.ensemble > 1, e.g. sampler=ensemble): the centres of
+                         the voxels its samples disagree on, in the mesh's frame
 
 Bad input (a capture the reader refuses, a bad config value) prints one `error:` line naming the
 file or key and exits with code 2, having written nothing.
@@ -30,7 +32,7 @@ from omegaconf import DictConfig, OmegaConf
 from pipeline import config as _config  # noqa: F401  (registers ${repo_root:})
 from pipeline.capture_graph import RESULT, capture_graph
 from stages.atomic import fsync_dir
-from stages.capture_result import WRITES
+from stages.capture_result import result_files
 
 EXIT_BAD_INPUT = 2
 
@@ -40,15 +42,15 @@ def output_folder(cfg: DictConfig, capture_name: str) -> Path:
     return Path(cfg.out) if cfg.out else Path(cfg.paths.outputs) / "reconstruct" / capture_name
 
 
-def publish(entry: Path, out: Path) -> None:
-    """Copy the entry's files into a hidden folder beside ``out``, then rename it into place
-    (a previous ``out`` is moved aside first and removed after)."""
+def publish(entry: Path, out: Path, names: tuple[str, ...]) -> None:
+    """Copy the entry's files ``names`` into a hidden folder beside ``out``, then rename it into
+    place (a previous ``out`` is moved aside first and removed after)."""
     out.parent.mkdir(parents=True, exist_ok=True)
     token = f"{os.getpid()}-{secrets.token_hex(4)}"
     staged, aside = out.parent / f".{out.name}.tmp-{token}", out.parent / f".{out.name}.old-{token}"
     try:
         staged.mkdir()
-        for name in WRITES:
+        for name in names:
             shutil.copy2(entry / name, staged / name)
         if out.exists():
             os.rename(out, aside)
@@ -73,7 +75,7 @@ def reconstruct(cfg: DictConfig) -> Path:
     experiment = Experiment(cfg, progress=False, graph=capture_graph(cfg))
     entry = experiment.executor.resolve()[RESULT].entries[0]
     out = output_folder(cfg, experiment.objects[0].object_id)
-    publish(entry, out)
+    publish(entry, out, result_files(cfg))
     return out
 
 
@@ -93,7 +95,7 @@ def run(cfg: DictConfig) -> int:
     except (ValueError, FileNotFoundError, RuntimeError) as exc:
         print(f"error: {one_line(exc)}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    print(f"reconstruction written to {out}: {', '.join(WRITES)}")
+    print(f"reconstruction written to {out}: {', '.join(result_files(cfg))}")
     return 0
 
 

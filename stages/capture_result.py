@@ -11,7 +11,10 @@ empty mesh files. It is compared with every view in that view's camera frame
 (stages.capture.report): overlay.png shows, per view, the photo, the reconstruction's
 silhouette over it and the depth residual; report.json holds the metrics pooled over the views
 (and each view's with several), object_to_camera (the reference view's) and object_to_world,
-where up came from, the method and every sampling setting, and what the reader dropped.
+where up came from, the method and every sampling setting, and what the reader dropped. With an
+ensemble (`sampler.ensemble` > 1) uncertain.ply holds, in the mesh's frame, the centres of the
+voxels whose mean occupancy probability lies in (0.1, 0.9): where the samples disagree, a map of
+where to look again; the report counts them.
 """
 from __future__ import annotations
 
@@ -19,12 +22,14 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import trimesh
 from omegaconf import DictConfig
 from PIL import Image
 
 from pipeline.stage import Stage, read_params
 from stages import sample
+from stages.align_score import UNCERTAIN_BAND
 from stages.decode import colour_from_views
 from stages.capture.frame import ObjectFrame
 from stages.capture.multiview import CaptureSet
@@ -33,6 +38,7 @@ from stages.capture.report import (DepthComparison, ReportSettings, box_diagonal
                                    stacked)
 
 WRITES = ("mesh.glb", "mesh.ply", "overlay.png", "report.json")
+UNCERTAIN_FILE = "uncertain.ply"
 CONVENTIONS = ("mesh in the world frame of the views' cam_to_world (a single view without one: its camera "
                "frame), metres; cameras in OpenCV axes (x right, y down, z forward); object_to_camera maps the "
                "canonical cube [-0.5, 0.5]^3 (z up) into the reference (first) view's camera frame by "
@@ -55,12 +61,17 @@ class CaptureResult:
     entry: Path
 
 
+def result_files(cfg: DictConfig) -> tuple[str, ...]:
+    """The files a capture's result holds: WRITES, and uncertain.ply for an ensemble."""
+    return WRITES + ((UNCERTAIN_FILE,) if sample.ensemble_size(cfg) > 1 else ())
+
+
 def stage(cfg: DictConfig) -> Stage:
     """The declaration: the report settings and everything the sample depends on (the report
     records those settings)."""
     return Stage(name="capture_result", version=1,
                  reads=("captures.report", "captures.refine_rounds", "captures.depth_fit", *sample.stage(cfg).reads),
-                 needs=("decode", "render_observations"), writes=WRITES, figures=("overlay.png",),
+                 needs=("decode", "render_observations"), writes=result_files(cfg), figures=("overlay.png",),
                  doc="Each capture's reconstruction in its frame (camera, or world with views), overlay and report.")
 
 
@@ -96,6 +107,9 @@ def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
         report = {**placement_report(frame, world, factor), "method": cfg.method.name, "settings": settings,
                   "input": views.info, "refine_rounds": int(cfg.captures.refine_rounds), "conventions": CONVENTIONS,
                   "mesh_vertices": 0 if mesh is None else len(mesh.vertices)}
+        if sample.ensemble_size(cfg) > 1:
+            report["uncertain_voxels"] = write_uncertain(decoded.logits, cfg.decode.threshold, world,
+                                                         out / UNCERTAIN_FILE)
         (out / "report.json").write_text(json.dumps({**metrics_report(captures, comparisons), **report}, indent=1))
 
 
@@ -106,6 +120,26 @@ def coloured_from_every_view(mesh: trimesh.Trimesh | None, views) -> trimesh.Tri
         return None
     mesh.visual.vertex_colors = colour_from_views(mesh, list(views.rgb), views.cameras)
     return mesh
+
+
+def uncertain_centres(logits: np.ndarray, band: tuple[float, float] = UNCERTAIN_BAND) -> np.ndarray:
+    """Canonical centres (N, 3) of the voxels whose occupancy probability lies strictly inside
+    ``band`` (for an ensemble's mean occupancy: where its members disagree)."""
+    probability = 1.0 / (1.0 + np.exp(-logits.astype(np.float64)))
+    index = np.argwhere((probability > band[0]) & (probability < band[1]))
+    return (index + 0.5) / logits.shape[0] - 0.5
+
+
+def write_uncertain(logits: np.ndarray, threshold: float, world: ObjectFrame, path: Path) -> dict:
+    """The uncertain voxels' centres placed by ``world`` (the mesh's frame, metres) as a PLY point
+    cloud (an empty file when there are none); their count and share of the occupied voxels
+    (logit > ``threshold``)."""
+    centres = uncertain_centres(logits)
+    placed = centres @ world.object_to_camera[:3, :3].T + world.object_to_camera[:3, 3]
+    path.write_bytes(trimesh.PointCloud(placed).export(file_type="ply") if len(placed) else b"")
+    occupied = int((logits > threshold).sum())
+    return {"count": len(centres), "of_occupied": len(centres) / max(occupied, 1),
+            "band": list(UNCERTAIN_BAND), "file": UNCERTAIN_FILE}
 
 
 def placement_report(frame: ObjectFrame, world: ObjectFrame, factor: float) -> dict:

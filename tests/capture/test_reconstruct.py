@@ -15,6 +15,7 @@ from pipeline.capture_graph import OBSERVE, RESULT, capture_graph
 from stages.capture.io import CaptureError, MissingCaptureFile, capture_points, read_capture, read_ground_truth
 from stages.capture.report import box_diagonal, compare_depth, fitted_depth_scale, metrics_of, overlay_image
 from stages.capture.simulate import SensorModel, simulate_capture
+from stages.capture_result import UNCERTAIN_FILE, WRITES, uncertain_centres
 from stages.datasets.captures import Captures, capture_fingerprint, capture_folders
 from tests.capture.util import DEBUG_RECONSTRUCT, reconstruct_debug, small_settings, write_capture
 from tests.conftest import compose_config, run_pipeline, tracked_runs
@@ -167,3 +168,25 @@ def test_reconstruct_end_to_end_and_cached_rerun(small_capture, tmp_path):
     computed = [c for c in last.index if c.startswith("metrics.computed.")]
     assert len(computed) >= 7 and all(last[c] == 0 for c in computed)
     assert (out / "report.json").read_bytes() == first
+
+
+def test_uncertain_centres_are_the_voxels_inside_the_band():
+    logits = np.full((4, 4, 4), -8.0)
+    logits[0, 1, 2] = 0.5                               # p 0.62: uncertain
+    logits[3, 3, 3] = -2.0                              # p 0.12: uncertain
+    logits[1, 1, 1] = 3.0                               # p 0.95: settled
+    assert np.allclose(uncertain_centres(logits), [[-0.375, -0.125, 0.125], [0.375, 0.375, 0.375]])
+
+
+def test_reconstruct_an_ensemble_maps_where_its_samples_disagree(small_capture, tmp_path):
+    out, report = reconstruct_debug(small_capture, tmp_path, extra=("sampler.ensemble=2",),
+                                    files=WRITES + (UNCERTAIN_FILE,))
+    assert report["settings"]["sampler.ensemble"] == 2
+    uncertain = report["uncertain_voxels"]
+    assert uncertain["count"] > 0 and 0.0 < uncertain["of_occupied"]
+    points = np.asarray(trimesh.load(out / UNCERTAIN_FILE).vertices)
+    assert len(points) == uncertain["count"]
+    mesh = trimesh.load(out / "mesh.ply", process=False)
+    margin = 0.25 * np.ptp(mesh.vertices, axis=0).max()
+    assert (points > mesh.bounds[0] - margin).all() and (points < mesh.bounds[1] + margin).all(), \
+        "the uncertain voxels are placed in the mesh's frame"

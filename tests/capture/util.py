@@ -58,11 +58,13 @@ DEBUG_RECONSTRUCT = ("debug=default", "sampler.steps=4", "guidance.final_steps=2
 """A tiny `pipeline.reconstruct` configuration for end-to-end tests."""
 
 
-def reconstruct_debug(capture: Path, tmp_path: Path) -> tuple[Path, dict]:
-    """`python -m pipeline.reconstruct` on a capture under DEBUG_RECONSTRUCT (outputs in
-    tmp_path): its output folder, checked to hold every file, and its report."""
-    proc = run_pipeline([f"capture={capture}", *DEBUG_RECONSTRUCT], tmp_path, module="pipeline.reconstruct")
+def reconstruct_debug(capture: Path, tmp_path: Path, extra: tuple[str, ...] = (),
+                      files: tuple[str, ...] = WRITES) -> tuple[Path, dict]:
+    """`python -m pipeline.reconstruct` on a capture under DEBUG_RECONSTRUCT and ``extra``
+    overrides (outputs in tmp_path): its output folder, checked to hold exactly ``files``, and
+    its report."""
+    proc = run_pipeline([f"capture={capture}", *DEBUG_RECONSTRUCT, *extra], tmp_path, module="pipeline.reconstruct")
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = tmp_path / "reconstruct" / capture.name
-    assert sorted(p.name for p in out.iterdir()) == sorted(WRITES)
+    assert sorted(p.name for p in out.iterdir()) == sorted(files)
     return out, json.loads((out / "report.json").read_text())
