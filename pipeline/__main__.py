@@ -19,7 +19,7 @@ from pipeline.sweeps import job_name, job_values, param_key
 KNOBS = ("method.name", "backbone.name", "dataset.name", "observability.name", "guidance.lambda_g",
          "guidance.likelihood", "guidance.through_network", "score.num_points", "render.novel_views", "render.novel_min_angle",
          "guidance.lambda_f", "sampler.steps", "guidance.schedule", "seed", "guidance.reduction",
-         "sampler.cfg_strength", "guidance.cooldown_start", "dataset.num_objects")
+         "sampler.cfg_strength", "guidance.cooldown_start", "dataset.num_objects", "sampler.ensemble")
 
 
 def knob_params(cfg: DictConfig, swept: dict[str, str]) -> dict:

@@ -25,6 +25,7 @@ from pipeline.config import CONF_DIR
 LOWER_IS_BETTER = {"cd": True, "sd": True, "perceptual": True, "iou": False}
 CAPTION_PARAMS = ("score.num_points", "render.novel_views", "render.novel_min_angle")
 SEED = "params.seed"
+ENSEMBLE = "params.sampler.ensemble"
 
 
 def levels() -> list[str]:
@@ -134,19 +135,20 @@ def _tex_cell(cell: Cell, best: float | None) -> str:
 def rows_table(frame, perceptual: str, spec: DictConfig) -> dict:
     """A table of named rows (``spec.rows``: id = the runs' ablation_row param, md / tex labels,
     and the paper's CD / LPIPS alongside when the spec gives them)."""
-    rows = []
+    rows, used = [], []
     for row in spec.rows:
         runs = _pick(frame, ablation_row=row.id)
+        used += runs
         entry = {"label": row.md, "tex": row.tex, "cells": _values(runs, perceptual), "found": bool(runs)}
         if "paper_cd" in row:
             entry["paper"] = {"cd": row.paper_cd, "lpips": row.paper_lpips}
         rows.append(entry)
-    return {"rows": rows, "metrics": ["cd", "sd", "perceptual", "iou"]}
+    return {"rows": rows, "metrics": ["cd", "sd", "perceptual", "iou"], "runs": used}
 
 
 def table1(frame, perceptual: str, spec: DictConfig) -> dict:
     """Methods x observability levels; the single-view prior at one level only (as the paper)."""
-    rows, level_names = [], levels()
+    rows, used, level_names = [], [], levels()
     for method in spec.methods:
         cells = {}
         for level in level_names:
@@ -154,10 +156,12 @@ def table1(frame, perceptual: str, spec: DictConfig) -> dict:
                 cells.update({f"{level}.{k}": Cell(None, shown=False) for k in _values([], perceptual)})
                 continue
             runs = _pick(frame, **{"method.name": method.name, "observability.name": level})
+            used += runs
             for k, c in _values(runs, perceptual).items():
                 cells[f"{level}.{k}"] = c
         rows.append({"label": method.label, "tex": method.label, "cells": cells, "found": True})
-    return {"rows": rows, "metrics": [f"{lv}.{k}" for lv in level_names for k in ("cd", "sd", "perceptual")]}
+    return {"rows": rows, "metrics": [f"{lv}.{k}" for lv in level_names for k in ("cd", "sd", "perceptual")],
+            "runs": used}
 
 
 def _unswept_label(runs: list[dict]) -> str:
@@ -173,14 +177,16 @@ def sweep_table(frame, perceptual: str, spec: DictConfig | None = None) -> dict:
     param_cols = [c for c in frame.columns if c.startswith("params.") and not c.startswith("params.sweep.")
                   and c != SEED and frame[c].nunique(dropna=True) > 1]
     idents = [tuple(str(v) for v in values) for values in frame[param_cols].itertuples(index=False)]
-    rows = []
+    rows, used = [], []
     for ident in dict.fromkeys(idents):
         runs = latest_per_seed(frame[[i == ident for i in idents]])
+        used += runs
         label = ", ".join(f"{c[7:]}={v}" for c, v in zip(param_cols, ident)) or _unswept_label(runs)
         rows.append({"label": label, "tex": label.replace("_", "\\_"), "cells": _values(runs, perceptual),
                      "found": True, "sort": ident})
     rows.sort(key=lambda r: tuple(_num(v) for v in r["sort"]))
-    return {"rows": rows, "metrics": ["cd", "sd", "perceptual", "iou"], "knobs": [c[7:] for c in param_cols]}
+    return {"rows": rows, "metrics": ["cd", "sd", "perceptual", "iou"], "knobs": [c[7:] for c in param_cols],
+            "runs": used}
 
 
 def _num(v: str):
@@ -304,6 +310,20 @@ def seeds_sentence(table: dict, frame) -> str:
     return f" Mean ± sample standard deviation over {over} (seed = {seeds})."
 
 
+def ensemble_sentence(runs: list[dict]) -> str:
+    """What the table's runs' shapes are when some are ensembles (``sampler.ensemble`` > 1; runs
+    that did not record it were single samples), and a warning when they mix sizes (else nothing)."""
+    values = [run.get(ENSEMBLE) for run in runs]
+    sizes = sorted({1 if value is None or value != value else int(value) for value in values} or {1})
+    if sizes == [1]:
+        return ""
+    if len(sizes) == 1:
+        return (f" Each shape is the mean occupancy of an ensemble of {sizes[0]} samples (sampler.ensemble), "
+                "the prior's too.")
+    return (f" The runs mix ensemble sizes ({', '.join(map(str, sizes))} samples; sampler.ensemble): "
+            "their cells are not comparable.")
+
+
 def build(table_name: str, uri: str, experiment: str, cfg: DictConfig) -> tuple[dict, str]:
     """The table structure (with its caption) and the perceptual metric's display name."""
     frame = latest_runs(uri, experiment)
@@ -315,7 +335,7 @@ def build(table_name: str, uri: str, experiment: str, cfg: DictConfig) -> tuple[
     spec = cfg.tables.get(table_name)
     builder = table1 if table_name == "table1" else rows_table if spec is not None and "rows" in spec else sweep_table
     table = builder(frame, col, spec)
-    table["caption"] = caption(cfg.caption, frame, name) + seeds_sentence(table, frame)
+    table["caption"] = caption(cfg.caption, frame, name) + seeds_sentence(table, frame) + ensemble_sentence(table["runs"])
     return table, name
 
 

@@ -94,3 +94,28 @@ def test_every_job_logs_the_seed_the_report_groups_by():
 
     params = knob_params(compose_config(["seed=3"]), {})
     assert params[SEED.removeprefix("params.")] == 3
+
+
+def test_the_caption_says_when_shapes_are_ensembles():
+    from pipeline.report import ENSEMBLE, ensemble_sentence
+
+    assert ensemble_sentence([{"params.seed": "0"}]) == "", "runs before ensembles were single samples"
+    assert ensemble_sentence([{ENSEMBLE: "1"}, {ENSEMBLE: "1"}]) == ""
+    assert "ensemble of 4 samples" in ensemble_sentence([{ENSEMBLE: "4"}, {ENSEMBLE: "4"}])
+    mixed = ensemble_sentence([{ENSEMBLE: "4"}, {ENSEMBLE: float("nan")}])
+    assert "mix ensemble sizes (1, 4" in mixed and "not comparable" in mixed
+
+
+def test_the_caption_reads_the_runs_the_table_shows():
+    import pandas as pd
+    from omegaconf import OmegaConf
+
+    from pipeline.report import ENSEMBLE, ensemble_sentence, rows_table
+
+    newest_first = pd.DataFrame({"params.ablation_row": ["r1", "r1"], ENSEMBLE: ["4", None], "params.seed": ["0", "0"],
+                                 "metrics.cd": [2.0, 3.0], "metrics.sd": [1.0, 1.0], "metrics.iou": [0.9, 0.8],
+                                 "metrics.stlpips_alex": [0.1, 0.1]})
+    spec = OmegaConf.create({"rows": [{"id": "r1", "md": "row", "tex": "row"}]})
+    table = rows_table(newest_first, "metrics.stlpips_alex", spec)
+    assert table["rows"][0]["cells"]["cd"].value == 2.0
+    assert "ensemble of 4 samples" in ensemble_sentence(table["runs"]), "the older single-sample run is not shown"
