@@ -59,6 +59,12 @@ UNCERTAIN_BAND = (0.1, 0.9)
 at its surface, for an ensemble (``sampler.ensemble``) also the voxels its members disagree on."""
 
 
+def uncertain_voxels(logits: np.ndarray, band: tuple[float, float] = UNCERTAIN_BAND) -> np.ndarray:
+    """The voxels (boolean, the grid's shape) whose occupancy probability lies strictly inside ``band``."""
+    probability = 1.0 / (1.0 + np.exp(-logits.astype(np.float64)))
+    return (probability > band[0]) & (probability < band[1])
+
+
 def uncertainty_terms(logits: np.ndarray, gt: np.ndarray, threshold: float,
                       band: tuple[float, float] = UNCERTAIN_BAND) -> dict[str, float]:
     """Whether a shape's uncertain voxels (occupancy probability strictly inside ``band``) are
@@ -67,8 +73,7 @@ def uncertainty_terms(logits: np.ndarray, gt: np.ndarray, threshold: float,
     the fraction of its wrong voxels that are uncertain; ``uncertain_wrong``, the fraction of
     the uncertain voxels that are wrong. Says whether an ensemble's disagreement is a usable
     map of where to look again."""
-    probability = 1.0 / (1.0 + np.exp(-logits.astype(np.float64)))
-    uncertain = (probability > band[0]) & (probability < band[1])
+    uncertain = uncertain_voxels(logits, band)
     wrong = (logits > threshold) != gt.astype(bool)
     flagged = int((wrong & uncertain).sum())
     return {"share": float(uncertain.sum() / max(int(gt.astype(bool).sum()), 1)),

@@ -29,7 +29,7 @@ from PIL import Image
 
 from pipeline.stage import Stage, read_params
 from stages import sample
-from stages.align_score import UNCERTAIN_BAND
+from stages.align_score import UNCERTAIN_BAND, uncertain_voxels
 from stages.decode import colour_from_views
 from stages.capture.frame import ObjectFrame
 from stages.capture.multiview import CaptureSet
@@ -125,9 +125,7 @@ def coloured_from_every_view(mesh: trimesh.Trimesh | None, views) -> trimesh.Tri
 def uncertain_centres(logits: np.ndarray, band: tuple[float, float] = UNCERTAIN_BAND) -> np.ndarray:
     """Canonical centres (N, 3) of the voxels whose occupancy probability lies strictly inside
     ``band`` (for an ensemble's mean occupancy: where its members disagree)."""
-    probability = 1.0 / (1.0 + np.exp(-logits.astype(np.float64)))
-    index = np.argwhere((probability > band[0]) & (probability < band[1]))
-    return (index + 0.5) / logits.shape[0] - 0.5
+    return (np.argwhere(uncertain_voxels(logits, band)) + 0.5) / logits.shape[0] - 0.5
 
 
 def write_uncertain(logits: np.ndarray, threshold: float, world: ObjectFrame, path: Path) -> dict:
