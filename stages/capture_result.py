@@ -39,6 +39,9 @@ from stages.capture.report import (DepthComparison, ReportSettings, box_diagonal
 
 WRITES = ("mesh.glb", "mesh.ply", "overlay.png", "report.json")
 UNCERTAIN_FILE = "uncertain.ply"
+EMPTY_PLY = (b"ply\nformat binary_little_endian 1.0\nelement vertex 0\n"
+             b"property float x\nproperty float y\nproperty float z\nend_header\n")
+"""A point cloud of no points (trimesh cannot export one): what uncertain.ply holds when the samples agree everywhere."""
 CONVENTIONS = ("mesh in the world frame of the views' cam_to_world (a single view without one: its camera "
                "frame), metres; cameras in OpenCV axes (x right, y down, z forward); object_to_camera maps the "
                "canonical cube [-0.5, 0.5]^3 (z up) into the reference (first) view's camera frame by "
@@ -130,11 +133,11 @@ def uncertain_centres(logits: np.ndarray, band: tuple[float, float] = UNCERTAIN_
 
 def write_uncertain(logits: np.ndarray, threshold: float, world: ObjectFrame, path: Path) -> dict:
     """The uncertain voxels' centres placed by ``world`` (the mesh's frame, metres) as a PLY point
-    cloud (an empty file when there are none); their count and share of the occupied voxels
+    cloud (a valid PLY of no vertices when there are none); their count and share of the occupied voxels
     (logit > ``threshold``)."""
     centres = uncertain_centres(logits)
     placed = centres @ world.object_to_camera[:3, :3].T + world.object_to_camera[:3, 3]
-    path.write_bytes(trimesh.PointCloud(placed).export(file_type="ply") if len(placed) else b"")
+    path.write_bytes(trimesh.PointCloud(placed).export(file_type="ply") if len(placed) else EMPTY_PLY)
     occupied = int((logits > threshold).sum())
     return {"count": len(centres), "of_occupied": len(centres) / max(occupied, 1),
             "band": list(UNCERTAIN_BAND), "file": UNCERTAIN_FILE}

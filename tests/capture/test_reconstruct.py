@@ -15,7 +15,8 @@ from pipeline.capture_graph import OBSERVE, RESULT, capture_graph
 from stages.capture.io import CaptureError, MissingCaptureFile, capture_points, read_capture, read_ground_truth
 from stages.capture.report import box_diagonal, compare_depth, fitted_depth_scale, metrics_of, overlay_image
 from stages.capture.simulate import SensorModel, simulate_capture
-from stages.capture_result import UNCERTAIN_FILE, WRITES, uncertain_centres
+from stages.capture.frame import ObjectFrame
+from stages.capture_result import UNCERTAIN_FILE, WRITES, uncertain_centres, write_uncertain
 from stages.datasets.captures import Captures, capture_fingerprint, capture_folders
 from tests.capture.util import DEBUG_RECONSTRUCT, reconstruct_debug, small_settings, write_capture
 from tests.conftest import compose_config, run_pipeline, tracked_runs
@@ -176,6 +177,16 @@ def test_uncertain_centres_are_the_voxels_inside_the_band():
     logits[3, 3, 3] = -2.0                              # p 0.12: uncertain
     logits[1, 1, 1] = 3.0                               # p 0.95: settled
     assert np.allclose(uncertain_centres(logits), [[-0.375, -0.125, 0.125], [0.375, 0.375, 0.375]])
+
+
+def test_samples_that_agree_everywhere_give_a_readable_empty_point_cloud(tmp_path):
+    logits = np.full((4, 4, 4), -8.0)
+    logits[1:3, 1:3, 1:3] = 8.0                         # occupied or empty, nowhere uncertain
+    frame = ObjectFrame(np.diag([2.0, 2.0, 2.0, 1.0]), np.array([0.0, 0.0, 1.0]), "test")
+    counts = write_uncertain(logits, 0.0, frame, tmp_path / UNCERTAIN_FILE)
+    assert counts["count"] == 0 and counts["of_occupied"] == 0.0
+    loaded = trimesh.load(tmp_path / UNCERTAIN_FILE, file_type="ply")
+    assert len(getattr(loaded, "vertices", [])) == 0 and len(getattr(loaded, "geometry", {})) == 0
 
 
 def test_reconstruct_an_ensemble_maps_where_its_samples_disagree(small_capture, tmp_path):
