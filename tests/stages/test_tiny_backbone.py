@@ -102,6 +102,24 @@ def test_inference_mlp_in_chunks_equals_the_modules(monkeypatch):
     assert torch.equal(traced, mlp(hg)) and traced.grad_fn is not None and len(chunk_rows) == 2
 
 
+def test_inference_self_attention_equals_the_module():
+    """Without autograd the block's self-attention projects with one addmm and attends with
+    scaled_dot_product_attention: the module's values to float rounding; with autograd it is
+    the module itself."""
+    from stages.backbones.tiny.model import DiTBlock, token_self_attention
+
+    torch.manual_seed(0)
+    attn = DiTBlock(32, 4).attn.eval()
+    h = torch.randn(3, 10, 32) * 2
+    with torch.no_grad():
+        expected = attn(h, h, h, need_weights=False)[0]
+        fast = token_self_attention(attn, h)
+    torch.testing.assert_close(fast, expected, rtol=1e-5, atol=1e-6)
+    hg = h.clone().requires_grad_(True)
+    traced = token_self_attention(attn, hg)
+    assert torch.equal(traced, attn(hg, hg, hg, need_weights=False)[0]) and traced.grad_fn is not None
+
+
 def test_conditioning_keeps_its_keys_values_and_cfg_pair_only_without_autograd():
     """A sampler's later steps reuse the image tokens' key-value projections and the CFG pair
     kept on the conditioning: the same velocity bit for bit; with autograd nothing is kept."""

@@ -180,21 +180,46 @@ def tanh_gelu(h: torch.Tensor) -> torch.Tensor:
     return u.sigmoid_().mul_(h)
 
 
+def cpu_inference(h: torch.Tensor) -> bool:
+    """Whether ``h`` is on the inference path the block's CPU functions serve: no autograd, CPU,
+    no autocast. Training, gradients through the network, autocast and other devices use the
+    modules as they are."""
+    return not torch.is_grad_enabled() and h.is_cpu and not torch.is_autocast_enabled("cpu")
+
+
 def token_mlp(mlp: nn.Sequential, h: torch.Tensor) -> torch.Tensor:
     """The block's MLP (Linear, tanh GELU, Linear) on tokens (B, N, W).
 
-    Inference on CPU (no autograd, no autocast) runs it MLP_CHUNK_ROWS token rows at a time
+    Inference on CPU (:func:`cpu_inference`) runs it MLP_CHUNK_ROWS token rows at a time
     with the sigmoid-form GELU: the MLP at batch 60 (a CFG step of 30 objects) took 9 ms
     against 17 ms as one pass on a 2-core AMD EPYC (docs/benchmarks.md), equal to float rounding.
-    Training, gradients through the network, autocast and other devices use the modules as they are.
     """
-    if torch.is_grad_enabled() or not h.is_cpu or torch.is_autocast_enabled("cpu"):
+    if not cpu_inference(h):
         return mlp(h)
     first, last = mlp[0], mlp[2]
     rows = h.reshape(-1, h.shape[-1])
     chunks = [torch.addmm(last.bias, tanh_gelu(torch.addmm(first.bias, part, first.weight.t())), last.weight.t())
               for part in rows.split(MLP_CHUNK_ROWS)]
     return (chunks[0] if len(chunks) == 1 else torch.cat(chunks)).view(*h.shape[:-1], last.out_features)
+
+
+def token_self_attention(attn: nn.MultiheadAttention, h: torch.Tensor) -> torch.Tensor:
+    """Self-attention of tokens (B, N, W) with the module's weights.
+
+    Inference on CPU (:func:`cpu_inference`) projects queries, keys and values in one addmm and
+    attends with ``scaled_dot_product_attention``: at batch 60 (a CFG step of 30 objects) 5.4-6.0
+    ms a block against 9.8-10.3 ms for ``nn.MultiheadAttention``'s own inference path, whose
+    bias-and-rescale reshuffle of the projections alone cost 2.7 ms (docs/benchmarks.md); equal
+    to it to float rounding. Otherwise the module as it is.
+    """
+    if not cpu_inference(h):
+        return attn(h, h, h, need_weights=False)[0]
+    B, N, W = h.shape
+    heads = attn.num_heads
+    qkv = torch.addmm(attn.in_proj_bias, h.reshape(-1, W), attn.in_proj_weight.t())
+    q, k, v = qkv.view(B, N, 3, heads, W // heads).permute(2, 0, 3, 1, 4).unbind(0)
+    y = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(B * N, W)
+    return torch.addmm(attn.out_proj.bias, y, attn.out_proj.weight.t()).view(B, N, W)
 
 
 class DiTBlock(nn.Module):
@@ -215,7 +240,7 @@ class DiTBlock(nn.Module):
     def forward(self, x, c, cond: "Conditioning", want_weights: bool):
         s1, b1, g1, s2, b2, g2 = self.ada(c)[:, None].chunk(6, dim=-1)
         h = self.norm1(x) * (1 + s1) + b1
-        x = x + g1 * self.attn(h, h, h, need_weights=False)[0]
+        x = x + g1 * token_self_attention(self.attn, h)
         y, weights = self.cross(self.norm2(x), cond, want_weights)
         x = x + y
         h = self.norm3(x) * (1 + s2) + b2
