@@ -13,7 +13,8 @@ score.{kept_reference_per_object_s, kept_reference_perceptual_s} (the same with 
 features kept, as a sweep's later rows score), score.{perceptual_gflop, perceptual_floor_s} (the
 perceptual networks' GFLOP per object and the seconds they need at least at the matmul rate),
 methods.<name>.per_object_s, peak_rss_mb, the
-machine it ran on, and bfloat16.{unguided_s, guided_s, speedup_unguided, speedup_guided} at the
+machine it ran on, cpu.{model, vector_kernels, native_bf16, amx} (the CPU's name, the widest
+vector kernels torch dispatches to on it, and its bfloat16 and AMX support), and bfloat16.{unguided_s, guided_s, speedup_unguided, speedup_guided} at the
 largest batch (the same step under bfloat16 autocast, only where the device computes bfloat16
 natively; null otherwise), and with ``bench.table2.enabled=true`` table2.{cold_s, cached_s}: the
 Table 2 sweep from an empty cache and then fully cached, as a user runs it, with
@@ -208,6 +209,34 @@ def op_shares(fn, repeats: int = 3) -> dict[str, float]:
     return {kind: value / whole for kind, value in sorted(totals.items())}
 
 
+def cpu_model(cpuinfo: str = "/proc/cpuinfo") -> str:
+    """The CPU's model name as the kernel reports it (``platform.processor()`` or the
+    architecture where there is no ``/proc/cpuinfo``)."""
+    try:
+        for line in Path(cpuinfo).read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name" and value.strip():
+                return value.strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def cpu_description() -> dict:
+    """What of the CPU a timing depends on: its model, the widest vector kernels torch dispatches
+    to (``DEFAULT``, ``AVX2``, ``AVX512``, ...), and whether it computes bfloat16 natively and has
+    AMX tiles. Two 2-core hosts named alike ran Table 2 in 407 and 578-759 s (docs/benchmarks.md),
+    so a report that does not say which CPU it ran on cannot be compared with another."""
+    return {"model": cpu_model(), "vector_kernels": torch.backends.cpu.get_cpu_capability(),
+            "native_bf16": bf16_supported("cpu"), "amx": bool(torch.cpu._is_amx_tile_supported())}
+
+
+def cpu_line(cpu: dict) -> str:
+    """The report's line for :func:`cpu_description`."""
+    return (f"CPU: {cpu['model']}, vector kernels {cpu['vector_kernels']}, native bfloat16 "
+            f"{'yes' if cpu['native_bf16'] else 'no'}, AMX {'yes' if cpu['amx'] else 'no'}")
+
+
 def batching_bound(step: dict, peak: float) -> dict:
     """What the batching gain could be at best: the largest batch's FLOPs per object at the
     machine's matmul rate, over the batch-1 time per object."""
@@ -364,7 +393,7 @@ def _bfloat16_line(result: dict) -> str:
 
 def to_markdown(result: dict) -> str:
     """The benchmark as Markdown tables."""
-    lines = [f"Machine: {result['machine']}", "",
+    lines = [f"Machine: {result['machine']}", "", cpu_line(result["cpu"]), "",
              "| batch | unguided s | guided s | floor s | guided/unguided | guided/floor | guided GFLOP/s |",
              "|---|---|---|---|---|---|---|"]
     for b, s in result["step"].items():
@@ -414,7 +443,7 @@ def main(cfg: DictConfig) -> None:
     for inp in inputs:
         inp.observations = likelihood.observe(likelihood_rays(inp.rays), bb.grid_resolution)
     result = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
-                         f"{cfg.threads} threads"}
+                         f"{cfg.threads} threads", "cpu": cpu_description()}
     result["step"] = step_costs(cfg, bb, inputs, list(cfg.bench.batches), cfg.bench.repeats)
     big = result["step"][str(max(cfg.bench.batches))]
     result["energy_share"] = big["energy_s"] / big["guided_s"]

@@ -184,6 +184,7 @@ def test_bench_writes_every_measured_key(tmp_path):
     assert 0 < bench["batching_bound"]["best_possible_gain"] and bench["batching_bound"]["matmul_peak_gflop_per_s"] > 0
     assert set(bench["methods"]) == {"prior", "spacecontrol", "mv", "tto", "ours", "ours_mv"}
     assert bench["peak_rss_mb"] > 0 and "guided GFLOP/s" in (tmp_path / "bench" / "bench.md").read_text()
+    assert bench["cpu"]["model"] and "CPU: " in (tmp_path / "bench" / "bench.md").read_text()
     assert bench["table2"]["cold_s"] > bench["table2"]["cached_s"] > 0, "the cached sweep reuses the cold one's entries"
     stages = bench["table2"]["cold_stages_s"]
     assert stages["sample"] > 0 and stages["align_score"] > 0 and sum(stages.values()) < bench["table2"]["cold_s"]

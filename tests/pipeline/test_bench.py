@@ -5,7 +5,8 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from pipeline.bench import energy_alone, interleaved_medians
+from pipeline.bench import cpu_description, cpu_line, cpu_model, energy_alone, interleaved_medians
+from stages.backbones.base import bf16_supported
 from stages.guidance.likelihoods import Rays, SubvoxelLikelihood
 from stages.guidance.ray_likelihood import BatchedRayObservations, ray_nll
 from tests.guidance.test_ray_likelihood import random_rays
@@ -35,3 +36,20 @@ def test_interleaved_medians_time_the_calls_in_turns():
     medians = interleaved_medians({"a": lambda: order.append("a"), "b": lambda: order.append("b")}, repeats=3)
     assert order == ["a", "b"] * 4
     assert set(medians) == {"a", "b"} and all(seconds >= 0 for seconds in medians.values())
+
+
+def test_cpu_model_reads_the_model_name_and_falls_back_without_cpuinfo(tmp_path):
+    """The model name comes from the kernel's cpuinfo; a host without one still gets a name."""
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text("processor\t: 0\nvendor_id\t: AuthenticAMD\nmodel name\t: AMD EPYC 9R14\nflags\t: fpu\n")
+    assert cpu_model(str(cpuinfo)) == "AMD EPYC 9R14"
+    assert cpu_model(str(tmp_path / "absent"))
+
+
+def test_the_report_says_which_cpu_and_bfloat16_it_ran_on():
+    """The description agrees with what refuses or allows backbone.dtype=bfloat16, and its line says it."""
+    cpu = cpu_description()
+    assert cpu["native_bf16"] == bf16_supported("cpu")
+    assert cpu["vector_kernels"] in {"DEFAULT", "VSX", "Z VECTOR", "NO AVX", "AVX2", "AVX512", "SVE256"}
+    line = cpu_line({"model": "X", "vector_kernels": "AVX2", "native_bf16": False, "amx": False})
+    assert line == "CPU: X, vector kernels AVX2, native bfloat16 no, AMX no"
