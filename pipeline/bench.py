@@ -12,11 +12,11 @@ batching_gain and batching_bound, rays.{build_s, per_s}, score.per_object_s with
 score.{kept_reference_per_object_s, kept_reference_perceptual_s} (the same with the GT's perceptual
 features kept, as a sweep's later rows score), score.{perceptual_gflop, perceptual_floor_s} (the
 perceptual networks' GFLOP per object and the seconds they need at least at the matmul rate),
-methods.<name>.per_object_s, peak_rss_mb, the
-machine it ran on, cpu.{model, vector_kernels, native_bf16, amx} (the CPU's name, the widest
-vector kernels torch dispatches to on it, and its bfloat16 and AMX support), and bfloat16.{unguided_s, guided_s, speedup_unguided, speedup_guided} at the
-largest batch (the same step under bfloat16 autocast, only where the device computes bfloat16
-natively; null otherwise), and with ``bench.table2.enabled=true`` table2.{cold_s, cached_s}: the
+methods.<name>.per_object_s, peak_rss_mb, the machine it ran on, cpu.{model, vector_kernels,
+native_bf16, amx} (the CPU's name, the widest vector kernels torch dispatches to on it, and its
+bfloat16 and AMX support), and bfloat16.{unguided_s, guided_s, speedup_unguided,
+speedup_guided} at the largest batch (the same step under bfloat16 autocast, only where the
+device computes bfloat16 natively; null otherwise), and with ``bench.table2.enabled=true`` table2.{cold_s, cached_s}: the
 Table 2 sweep from an empty cache and then fully cached, as a user runs it, with
 table2.cold_stages_s (each stage node's computing seconds summed over the cold sweep's jobs;
 null otherwise).
