@@ -1,7 +1,9 @@
 """Hydra/OmegaConf setup shared by every entry point."""
 from __future__ import annotations
 
+import ctypes
 import sys
+from functools import lru_cache
 from pathlib import Path
 
 from omegaconf import OmegaConf
@@ -54,14 +56,36 @@ def bound_heap_retention(threshold: int = HEAP_MMAP_THRESHOLD_BYTES) -> bool:
     it, at the same speed (measured on the sample stage). Nothing happens off glibc or when
     the user set MALLOC_MMAP_THRESHOLD_ themselves. The `pipeline` package calls it on import.
     """
-    import ctypes
     import os
 
-    if "MALLOC_MMAP_THRESHOLD_" in os.environ:
-        return False
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-    except OSError:
+    libc = _glibc()
+    if "MALLOC_MMAP_THRESHOLD_" in os.environ or libc is None:
         return False
     m_mmap_threshold = -3
     return bool(libc.mallopt(m_mmap_threshold, int(threshold)))
+
+
+def return_free_heap() -> bool:
+    """Hand the free pages inside glibc's heap back to the system (``malloc_trim``, well under
+    a millisecond); returns whether it ran (never off glibc).
+
+    A stage's smaller tensors, meshes and arrays leave freed blocks spread through the heap,
+    which stay resident: the default run carried its scoring's and sampling's high-water marks
+    into the next stages and peaked at 1,935-1,981 MiB from an empty store, 1,757-1,764 MiB
+    with this called after every node (docs/benchmarks.md). The executor calls it after each node.
+    """
+    libc = _glibc()
+    if libc is None:
+        return False
+    libc.malloc_trim(0)
+    return True
+
+
+@lru_cache(maxsize=1)
+def _glibc() -> ctypes.CDLL | None:
+    """glibc as a ctypes library, or None where the C library is another."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return None
+    return libc if hasattr(libc, "malloc_trim") and hasattr(libc, "mallopt") else None

@@ -20,6 +20,7 @@ from tqdm import tqdm
 
 from pipeline.cache import Cache, StageKey, stage_key
 from pipeline.checkpoints import Checkpoints
+from pipeline.config import return_free_heap
 from pipeline.context import Context
 from pipeline.stage import Stage
 
@@ -102,7 +103,8 @@ class Executor:
 
     ``objects`` need an ``entry`` (the per-object folder name) and may be anything else the
     stages want. Artifacts are loaded once per node and object and released when every node
-    that reads them has run (result nodes keep theirs for the summary).
+    that reads them has run (result nodes keep theirs for the summary); after each node the
+    heap's free pages go back to the system (:func:`pipeline.config.return_free_heap`).
     """
 
     def __init__(self, graph: Graph, ctx: Context, objects: list, cache: Cache) -> None:
@@ -154,6 +156,7 @@ class Executor:
             self._run_node(self.runs[node.name], show)
             for provider in self._upstream(node).values():
                 self._release_if_done(provider)
+            return_free_heap()
         return self.runs
 
     def _run_node(self, run: NodeRun, show: bool) -> None:

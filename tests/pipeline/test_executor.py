@@ -109,6 +109,14 @@ def test_artifacts_of_a_node_are_released_once_its_readers_ran(tmp_path):
     assert ex.resolve().keys() == ex.runs.keys()
 
 
+def test_the_heap_is_trimmed_after_every_node_after_its_inputs_are_released(tmp_path, monkeypatch):
+    ex = _executor(tmp_path, _graph())
+    trims = []
+    monkeypatch.setattr("pipeline.executor.return_free_heap", lambda: trims.append(set(ex._loaded)))
+    ex.run()
+    assert trims == [set(), set()]   # the second: "count", read by "double", already released
+
+
 def test_a_graph_refuses_unknown_or_later_providers():
     with pytest.raises(ValueError, match="does not run before it"):
         Graph((Node("double", DOUBLE, {"count": "count"}), Node("count", COUNT)))

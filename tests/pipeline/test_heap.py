@@ -1,4 +1,5 @@
-"""The pipeline returns freed batch-sized buffers to the system (glibc's mmap threshold fixed)."""
+"""The pipeline returns freed memory to the system: batch-sized buffers (glibc's mmap threshold fixed)
+and the free pages inside the heap after every stage (malloc_trim)."""
 from __future__ import annotations
 
 import subprocess
@@ -25,8 +26,9 @@ print(rss_mb() - before)
 """
 
 
-def _retained_mb(importing: str) -> float:
-    out = subprocess.run([sys.executable, "-c", RETAINED_MB, importing], cwd=REPO_ROOT, check=True,
+def _measured_mb(script: str, mode: str) -> float:
+    """What ``script`` prints, run in a fresh interpreter with ``mode`` as its argument."""
+    out = subprocess.run([sys.executable, "-c", script, mode], cwd=REPO_ROOT, check=True,
                          capture_output=True, text=True, env={"PATH": "/usr/bin:/bin"})
     return float(out.stdout.strip())
 
@@ -35,7 +37,39 @@ def _retained_mb(importing: str) -> float:
 def test_importing_pipeline_stops_freed_buffers_staying_resident() -> None:
     """A freed 20 MB buffer stays resident in a plain interpreter (the control) and not after
     `import pipeline`."""
-    control = _retained_mb("plain")
+    control = _measured_mb(RETAINED_MB, "plain")
     if control < 15:
         pytest.skip(f"this C library does not keep freed 20 MB buffers resident ({control:.1f} MB)")
-    assert _retained_mb("pipeline") < 5
+    assert _measured_mb(RETAINED_MB, "pipeline") < 5
+
+
+FRAGMENTED_MB = """
+import ctypes
+import sys
+from pipeline.config import return_free_heap
+def rss_mb():
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("VmRSS")) / 1024
+libc = ctypes.CDLL("libc.so.6")
+libc.malloc.restype = ctypes.c_void_p
+libc.free.argtypes = [ctypes.c_void_p]
+blocks = [libc.malloc(4000) for _ in range(40000)]   # 160 MB in the heap, each block below any mmap threshold
+for b in blocks:
+    ctypes.memset(b, 1, 4000)
+for i, b in enumerate(blocks):
+    if i % 32:   # every 32nd block stays allocated, the last one included: the heap cannot shrink from its top
+        libc.free(b)
+before = rss_mb()
+if sys.argv[1] == "trim":
+    assert return_free_heap()
+print(before - rss_mb())
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc behaviour")
+def test_free_pages_inside_the_heap_go_back_to_the_system() -> None:
+    """Blocks freed between live ones stay resident (the control) until return_free_heap, which
+    the executor calls after every node."""
+    if _measured_mb(FRAGMENTED_MB, "control") > 20:
+        pytest.skip("this C library returns free pages inside its heap by itself")
+    assert _measured_mb(FRAGMENTED_MB, "trim") > 100
