@@ -12,6 +12,10 @@ bench:
     enabled: false      # true: also time `python -m pipeline +ablation=table2 -m` from an empty cache (renders
                         # included), then fully cached, in a fresh temporary store (about 13 minutes on 2 cores)
     overrides: []       # extra overrides of that sweep (the tests pass debug sizes)
+  default_run:
+    enabled: false      # true: also run `python -m pipeline` once in a fresh temporary store (renders included) and
+                        # report its wall seconds and peak resident memory (about 4 minutes on 2 cores)
+    overrides: []       # extra overrides of that run (the tests pass debug sizes)
 tracking:
   enabled: false
 hydra:

@@ -12,7 +12,7 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from pipeline import config as _config  # noqa: F401  (registers ${repo_root:})
+from pipeline.config import peak_memory_mib  # importing pipeline.config registers ${repo_root:}
 from pipeline.summary import aggregate, format_summary, observation_line, observation_totals, seconds_line
 from pipeline.sweeps import job_name, job_values, param_key
 
@@ -91,6 +91,7 @@ def run_job(cfg: DictConfig) -> dict:
         note = _perceptual_note(experiment)
         if run is not None:
             figures = log_experiment(run, experiment, outcome, metrics)
+            run.log_metrics({"peak_memory_mib": peak_memory_mib()})
             run.set_tags({"obsguide.perceptual_note": note})
             _raise_if_interrupted()
             run.end("FINISHED")
@@ -103,6 +104,7 @@ def run_job(cfg: DictConfig) -> dict:
         print(observation_line(experiment.observation_counts))
     if spent := seconds_line(outcome.seconds):
         print(spent)
+    print(f"peak memory: {peak_memory_mib():,.0f} MiB resident (this process so far)")
     if run is not None:
         print(f"MLflow run {run.run_id} in experiment '{experiment_name}' at {uri}")
         print(f"compare runs: {ui_hint(uri, run.experiment_id)}")

@@ -19,7 +19,9 @@ speedup_guided} at the largest batch (the same step under bfloat16 autocast, onl
 device computes bfloat16 natively; null otherwise), and with ``bench.table2.enabled=true`` table2.{cold_s, cached_s}: the
 Table 2 sweep from an empty cache and then fully cached, as a user runs it, with
 table2.cold_stages_s (each stage node's computing seconds summed over the cold sweep's jobs;
-null otherwise).
+null otherwise), and with ``bench.default_run.enabled=true`` default_run.{cold_s, peak_rss_mb}:
+the default run from an empty store, its wall seconds and its peak resident memory (MiB, as
+peak_rss_mb; null otherwise).
 The step measurements of every batch are timed in turns, so that their ratios (the batching
 gain included) survive a host whose speed drifts between minutes.
 """
@@ -43,8 +45,8 @@ from omegaconf import DictConfig, OmegaConf
 
 from hydra.utils import instantiate
 
-from pipeline import config as _config  # noqa: F401
 from pipeline.cache import write_report
+from pipeline.config import high_water_mib
 from pipeline.experiment import Experiment
 from pipeline.graph import NOVEL, RENDER, method_config, observation_graph
 from stages.align_score import perceptual_metric
@@ -345,20 +347,53 @@ def table2_times(cfg: DictConfig) -> dict | None:
     store, its own MLflow store included; None unless ``bench.table2.enabled``."""
     if not cfg.bench.table2.enabled:
         return None
-    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
     times = {}
     with tempfile.TemporaryDirectory(prefix="obsguide-table2-") as store:
-        args = [sys.executable, "-m", "pipeline", "+ablation=table2", *cfg.bench.table2.overrides,
-                f"paths.outputs={store}", "-m"]
+        args = ["+ablation=table2", *cfg.bench.table2.overrides, f"paths.outputs={store}", "-m"]
         for name in ("cold_s", "cached_s"):
-            start = time.perf_counter()
-            proc = subprocess.run(args, cwd=Path(__file__).resolve().parents[1], env=env, capture_output=True, text=True)
-            if proc.returncode != 0:
-                raise RuntimeError(f"the Table 2 sweep failed ({' '.join(args[1:])}): {proc.stderr[-2000:]}")
-            times[name] = time.perf_counter() - start
+            times[name], _ = timed_pipeline(args, "the Table 2 sweep")
             if name == "cold_s":
                 times["cold_stages_s"] = _sweep_stage_seconds(store)
     return times
+
+
+def default_run_cost(cfg: DictConfig) -> dict | None:
+    """The default run as a user's first one (``python -m pipeline`` plus
+    ``bench.default_run.overrides``, in a fresh temporary store, renders included): its wall
+    seconds and the peak resident memory of its process in MiB (``cold_s``, ``peak_rss_mb``;
+    its rendering worker, a few hundred MiB, apart), which the benchmark's own peak does not
+    show; None unless ``bench.default_run.enabled``."""
+    if not cfg.bench.default_run.enabled:
+        return None
+    with tempfile.TemporaryDirectory(prefix="obsguide-default-") as store:
+        seconds, peak = timed_pipeline([*cfg.bench.default_run.overrides, f"paths.outputs={store}"], "the default run")
+    return {"cold_s": seconds, "peak_rss_mb": peak}
+
+
+def timed_pipeline(args: list[str], what: str, poll_s: float = 0.1) -> tuple[float, float | None]:
+    """Wall seconds and peak resident memory (MiB) of ``python -m pipeline *args`` run in the
+    repository, without the caller's MLFLOW_TRACKING_URI (so it tracks into its own store).
+
+    The peak is the child's VmHWM read every ``poll_s`` while it runs (None without /proc): its
+    own high-water mark, whereas its ``ru_maxrss`` would start at this large process's resident
+    size, which the kernel carries over into a forked child at exec. Raises RuntimeError with the
+    end of its stderr when it fails."""
+    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
+    peak = None
+    with tempfile.TemporaryFile(mode="w+") as stderr:
+        start = time.perf_counter()
+        proc = subprocess.Popen([sys.executable, "-m", "pipeline", *args], cwd=Path(__file__).resolve().parents[1],
+                                env=env, stdout=subprocess.DEVNULL, stderr=stderr, text=True)
+        while proc.poll() is None:
+            seen = high_water_mib(proc.pid)
+            if seen is not None:
+                peak = max(seen, peak or 0.0)
+            time.sleep(poll_s)
+        seconds = time.perf_counter() - start
+        if proc.returncode != 0:
+            stderr.seek(0)
+            raise RuntimeError(f"{what} failed ({' '.join(args)}): {stderr.read()[-2000:]}")
+    return seconds, peak
 
 
 def _sweep_stage_seconds(store: str) -> dict[str, float]:
@@ -380,6 +415,16 @@ def _table2_line(result: dict) -> str:
     stages = ", ".join(f"{name} {sec:.0f}" for name, sec in t["cold_stages_s"].items() if sec >= 0.5)
     return (f"Table 2 sweep: {t['cold_s']:.0f} s from an empty cache (renders included), {t['cached_s']:.1f} s fully "
             f"cached; the cold sweep's stage seconds summed over its jobs: {stages}")
+
+
+def default_run_line(result: dict) -> str:
+    """The report's line on the default run from an empty store (or how to measure it)."""
+    run = result.get("default_run")
+    if run is None:
+        return ("default run from an empty store: not measured (bench.default_run.enabled=true runs it, about 4 minutes "
+                "on 2 cores)")
+    peak = "not readable here (no /proc)" if run["peak_rss_mb"] is None else f"{run['peak_rss_mb']:.0f} MiB"
+    return f"default run from an empty store (renders included): {run['cold_s']:.0f} s, peak RSS of its process {peak}"
 
 
 def _bfloat16_line(result: dict) -> str:
@@ -415,7 +460,7 @@ def to_markdown(result: dict) -> str:
               f"{result['score']['perceptual_floor_s']:.2f} s at the matmul rate below",
               f"per-object batch-30 vs batch-1 step time: {result['batching_gain']:.3f} (best possible at the "
               f"{bound['matmul_peak_gflop_per_s']:.0f} GFLOP/s of a 2048^2 fp32 matmul: {bound['best_possible_gain']:.3f})",
-              _bfloat16_line(result), _table2_line(result),
+              _bfloat16_line(result), _table2_line(result), default_run_line(result),
               "", "Share of a guided step's operator time by kind (torch profiler, self time of aten ops):", "",
               "| batch | " + " | ".join(kinds) + " |", "|---|" + "---|" * len(kinds)]
     lines += [f"| {b} | " + " | ".join(f"{st['guided_op_shares'].get(k, 0.0):.2f}" for k in kinds) + " |"
@@ -423,7 +468,7 @@ def to_markdown(result: dict) -> str:
     lines += ["",
               "| method | s / object | steps |", "|---|---|---|"]
     lines += [f"| {k} | {v['per_object_s']:.2f} | {v['steps']} |" for k, v in result["methods"].items()]
-    lines += ["", f"peak RSS: {result['peak_rss_mb']:.0f} MB"]
+    lines += ["", f"peak RSS of the benchmark process: {result['peak_rss_mb']:.0f} MiB"]
     return "\n".join(lines) + "\n"
 
 
@@ -461,6 +506,7 @@ def main(cfg: DictConfig) -> None:
     result["methods"] = method_costs(experiment, inputs, cfg.bench.method_steps, list(cfg.bench.methods))
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     result["table2"] = table2_times(cfg)
+    result["default_run"] = default_run_cost(cfg)
     md = to_markdown(result)
     write_report(Path(cfg.paths.outputs) / "bench", "bench", result, md)
     print(md)

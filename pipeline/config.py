@@ -46,22 +46,35 @@ def check_address_space(minimum_gib: float = MIN_ADDRESS_SPACE_GIB) -> None:
 HEAP_MMAP_THRESHOLD_BYTES = 16 * 2**20
 """Allocations at least this large get their own mapping, returned to the system when freed."""
 
+HEAP_TRIM_THRESHOLD_BYTES = 64 * 2**20
+"""Free memory at the top of the heap kept for the next allocations instead of being returned at
+once; the executor returns it between stages (:func:`return_free_heap`)."""
 
-def bound_heap_retention(threshold: int = HEAP_MMAP_THRESHOLD_BYTES) -> bool:
-    """Fix glibc's mmap threshold at ``threshold`` bytes; returns whether it was set.
 
-    glibc raises the threshold after each large free (up to 32 MB), so the batch-sized
+def bound_heap_retention(threshold: int = HEAP_MMAP_THRESHOLD_BYTES, trim: int = HEAP_TRIM_THRESHOLD_BYTES) -> bool:
+    """Fix glibc's mmap threshold at ``threshold`` bytes and its trim threshold at ``trim``;
+    returns whether the mmap threshold was set.
+
+    glibc raises the mmap threshold after each large free (up to 32 MB), so the batch-sized
     tensors of a sampling step (a batch of 30 at 64^3 is 31 MB) are then carved from the heap
     and kept there after they are freed: the default run's peak memory was 230 MB higher for
-    it, at the same speed (measured on the sample stage). Nothing happens off glibc or when
-    the user set MALLOC_MMAP_THRESHOLD_ themselves. The `pipeline` package calls it on import.
+    it, at the same speed (measured on the sample stage). Fixing it also stops glibc adapting
+    its trim threshold, which then stays at 128 KB: every free at the heap's top handed the
+    pages back and the next allocation faulted them in again, which made a guided sampling step
+    at batch 30 about 20 % slower than with 64 MB kept (docs/benchmarks.md). Each is left as
+    it is when the user set MALLOC_MMAP_THRESHOLD_ or MALLOC_TRIM_THRESHOLD_; nothing happens
+    off glibc. The `pipeline` package calls it on import.
     """
     import os
 
     libc = _glibc()
-    if "MALLOC_MMAP_THRESHOLD_" in os.environ or libc is None:
+    if libc is None:
         return False
-    m_mmap_threshold = -3
+    m_trim_threshold, m_mmap_threshold = -1, -3
+    if "MALLOC_TRIM_THRESHOLD_" not in os.environ:
+        libc.mallopt(m_trim_threshold, int(trim))
+    if "MALLOC_MMAP_THRESHOLD_" in os.environ:
+        return False
     return bool(libc.mallopt(m_mmap_threshold, int(threshold)))
 
 
@@ -71,7 +84,7 @@ def return_free_heap() -> bool:
 
     A stage's smaller tensors, meshes and arrays leave freed blocks spread through the heap,
     which stay resident: the default run carried its scoring's and sampling's high-water marks
-    into the next stages and peaked at 1,935-1,981 MiB from an empty store, 1,757-1,764 MiB
+    into the next stages and peaked at 1,935-1,981 MiB from an empty store, 1,598-1,764 MiB
     with this called after every node (docs/benchmarks.md). The executor calls it after each node.
     """
     libc = _glibc()
@@ -79,6 +92,30 @@ def return_free_heap() -> bool:
         return False
     libc.malloc_trim(0)
     return True
+
+
+def high_water_mib(pid: int | str = "self") -> float | None:
+    """A process's peak resident memory so far in MiB (Linux's VmHWM: the high-water mark of
+    its own memory since it started its program), or None without /proc or once it has gone."""
+    try:
+        with open(f"/proc/{pid}/status") as lines:
+            return next((int(line.split()[1]) / 1024 for line in lines if line.startswith("VmHWM:")), None)
+    except OSError:
+        return None
+
+
+def peak_memory_mib() -> float:
+    """This process's peak resident memory so far in MiB: :func:`high_water_mib`, not
+    ``ru_maxrss``, which on Linux also holds the resident size of the parent it was forked from
+    (the kernel carries it over at exec), so a run started by a large process would report
+    that one's size; ``ru_maxrss`` only where there is no /proc."""
+    import resource
+
+    peak = high_water_mib()
+    if peak is not None:
+        return peak
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 1024
 
 
 @lru_cache(maxsize=1)

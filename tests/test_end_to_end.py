@@ -28,6 +28,7 @@ def test_single_run_prints_summary_and_tracks(store):
     row = runs.iloc[0]
     assert row["params.method.name"] == "ours" and row["params.sampler.steps"] == "4"
     assert row["metrics.cd"] > 0 and row["metrics.prior_cd"] > 0
+    assert row["metrics.peak_memory_mib"] > 200 and "peak memory: " in proc.stdout, "torch alone is resident above 200 MiB"
     assert row["tags.stage_key.sample"] and row["tags.stage_key.sample_prior"]
     artifacts = Path(row["artifact_uri"].replace("file://", ""))
     assert (artifacts / "per_object.csv").is_file() and (artifacts / "config.yaml").is_file()
@@ -161,7 +162,9 @@ def test_bench_writes_every_measured_key(tmp_path):
     result = run_pipeline(["debug=default", "bench.batches=[1,2]", "bench.repeats=1", "bench.objects=2",
                            "bench.method_steps=2", "bench.table2.enabled=true",
                            'bench.table2.overrides=["debug=default","dataset.num_objects=1","table2.short_steps=2",'
-                           '"table2.long_steps=2"]'], tmp_path, module="pipeline.bench")
+                           '"table2.long_steps=2"]', "bench.default_run.enabled=true",
+                           'bench.default_run.overrides=["debug=default","dataset.num_objects=1"]'],
+                          tmp_path, module="pipeline.bench")
     assert result.returncode == 0, result.stderr[-3000:]
     bench = json.loads((tmp_path / "bench" / "bench.json").read_text())
     for batch in ("1", "2"):
@@ -188,6 +191,10 @@ def test_bench_writes_every_measured_key(tmp_path):
     assert bench["table2"]["cold_s"] > bench["table2"]["cached_s"] > 0, "the cached sweep reuses the cold one's entries"
     stages = bench["table2"]["cold_stages_s"]
     assert stages["sample"] > 0 and stages["align_score"] > 0 and sum(stages.values()) < bench["table2"]["cold_s"]
+    default = bench["default_run"]
+    assert default["cold_s"] > 0 and 300 < default["peak_rss_mb"] < 100_000, "torch alone is resident above 300 MiB"
+    assert f"default run from an empty store (renders included): {default['cold_s']:.0f} s, peak RSS of its process" in (
+        tmp_path / "bench" / "bench.md").read_text()
     from stages.backbones.base import bf16_supported
 
     if bf16_supported("cpu"):

@@ -5,7 +5,8 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from pipeline.bench import cpu_description, cpu_line, cpu_model, energy_alone, interleaved_medians
+from pipeline.bench import (cpu_description, cpu_line, cpu_model, default_run_line, energy_alone, interleaved_medians,
+                            timed_pipeline)
 from stages.backbones.base import bf16_supported
 from stages.guidance.likelihoods import Rays, SubvoxelLikelihood
 from stages.guidance.ray_likelihood import BatchedRayObservations, ray_nll
@@ -53,3 +54,16 @@ def test_the_report_says_which_cpu_and_bfloat16_it_ran_on():
     assert cpu["vector_kernels"] in {"DEFAULT", "VSX", "Z VECTOR", "NO AVX", "AVX2", "AVX512", "SVE256"}
     line = cpu_line({"model": "X", "vector_kernels": "AVX2", "native_bf16": False, "amx": False})
     assert line == "CPU: X, vector kernels AVX2, native bfloat16 no, AMX no"
+
+
+def test_a_failing_pipeline_child_raises_with_the_end_of_its_error():
+    """What the bench runs as a user would (the default run, the Table 2 sweep) fails loudly."""
+    with pytest.raises(RuntimeError, match=r"(?s)the default run failed \(no_such_key=1\).*no_such_key"):
+        timed_pipeline(["no_such_key=1"], "the default run")
+
+
+def test_the_default_run_line_gives_its_time_and_peak_or_says_how_to_measure_it():
+    assert "not measured (bench.default_run.enabled=true runs it" in default_run_line({"default_run": None})
+    line = default_run_line({"default_run": {"cold_s": 251.6, "peak_rss_mb": 1763.5}})
+    assert line == "default run from an empty store (renders included): 252 s, peak RSS of its process 1764 MiB"
+    assert default_run_line({"default_run": {"cold_s": 9.0, "peak_rss_mb": None}}).endswith("not readable here (no /proc)")

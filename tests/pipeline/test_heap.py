@@ -73,3 +73,59 @@ def test_free_pages_inside_the_heap_go_back_to_the_system() -> None:
     if _measured_mb(FRAGMENTED_MB, "control") > 20:
         pytest.skip("this C library returns free pages inside its heap by itself")
     assert _measured_mb(FRAGMENTED_MB, "trim") > 100
+
+
+CHILD_PEAKS = """
+import resource
+from pipeline.config import peak_memory_mib
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, peak_memory_mib())
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc and the kernel's ru_maxrss at exec")
+def test_a_run_reports_its_own_peak_not_the_resident_size_of_the_process_that_started_it() -> None:
+    """A child started by a process holding 400 MiB: ru_maxrss carries the parent's size over,
+    peak_memory_mib (what runs log and the bench reads) does not."""
+    from pipeline.config import high_water_mib
+
+    held = bytearray(400 * 2**20)
+    held[::4096] = b"\1" * len(held[::4096])
+    assert high_water_mib() > 400 and high_water_mib(2**22 + 1) is None
+    out = subprocess.run([sys.executable, "-c", CHILD_PEAKS], cwd=REPO_ROOT, check=True, capture_output=True, text=True,
+                         env={"PATH": "/usr/bin:/bin"})
+    inherited, own = map(float, out.stdout.split())
+    assert inherited > 400 > 200 > own
+
+
+KEPT_MB = """
+import ctypes
+import sys
+import numpy as np
+if sys.argv[1] == "pipeline":
+    import pipeline
+def rss_mb():
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("VmRSS")) / 1024
+before = rss_mb()
+a = np.ones(8 * 2**20 // 8)
+del a   # 8 MB freed at the top of the heap (or unmapped, where glibc mapped it on its own)
+kept = rss_mb() - before
+ctypes.CDLL("libc.so.6").malloc_trim(0)   # what return_free_heap does
+print(kept, rss_mb() - before)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc behaviour")
+def test_a_stage_reuses_freed_memory_at_the_heap_top_and_the_executor_returns_it() -> None:
+    """After `import pipeline` a freed 8 MB block stays for the next allocation instead of being
+    faulted in again (the trim threshold), until return_free_heap hands it back."""
+    def kept_and_after_trim(importing: str) -> list[float]:
+        out = subprocess.run([sys.executable, "-c", KEPT_MB, importing], cwd=REPO_ROOT, check=True, capture_output=True,
+                             text=True, env={"PATH": "/usr/bin:/bin"})
+        return [float(x) for x in out.stdout.split()]
+
+    control, _ = kept_and_after_trim("plain")
+    if control > 6:
+        pytest.skip(f"this C library keeps a freed 8 MB block by itself ({control:.1f} MB)")
+    kept, after_trim = kept_and_after_trim("pipeline")
+    assert kept > 6 and after_trim < 2
