@@ -30,7 +30,6 @@ from __future__ import annotations
 import math
 import os
 import platform
-import resource
 import statistics
 import subprocess
 import sys
@@ -46,7 +45,7 @@ from omegaconf import DictConfig, OmegaConf
 from hydra.utils import instantiate
 
 from pipeline.cache import write_report
-from pipeline.config import high_water_mib
+from pipeline.config import high_water_mib, peak_memory_mib
 from pipeline.experiment import Experiment
 from pipeline.graph import NOVEL, RENDER, method_config, observation_graph
 from stages.align_score import perceptual_metric
@@ -504,7 +503,7 @@ def main(cfg: DictConfig) -> None:
     result["rays"] = result_rays
     result["score"] = score_cost(experiment, inputs, peak)
     result["methods"] = method_costs(experiment, inputs, cfg.bench.method_steps, list(cfg.bench.methods))
-    result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    result["peak_rss_mb"] = peak_memory_mib()
     result["table2"] = table2_times(cfg)
     result["default_run"] = default_run_cost(cfg)
     md = to_markdown(result)

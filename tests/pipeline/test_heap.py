@@ -26,11 +26,17 @@ print(rss_mb() - before)
 """
 
 
-def _measured_mb(script: str, mode: str) -> float:
-    """What ``script`` prints, run in a fresh interpreter with ``mode`` as its argument."""
-    out = subprocess.run([sys.executable, "-c", script, mode], cwd=REPO_ROOT, check=True,
+def _printed(script: str, *args: str) -> list[float]:
+    """The numbers ``script`` prints, run in a fresh interpreter with ``args``."""
+    out = subprocess.run([sys.executable, "-c", script, *args], cwd=REPO_ROOT, check=True,
                          capture_output=True, text=True, env={"PATH": "/usr/bin:/bin"})
-    return float(out.stdout.strip())
+    return [float(x) for x in out.stdout.split()]
+
+
+def _measured_mb(script: str, mode: str) -> float:
+    """The one number ``script`` prints, run with ``mode`` as its argument."""
+    value, = _printed(script, mode)
+    return value
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc behaviour")
@@ -91,9 +97,7 @@ def test_a_run_reports_its_own_peak_not_the_resident_size_of_the_process_that_st
     held = bytearray(400 * 2**20)
     held[::4096] = b"\1" * len(held[::4096])
     assert high_water_mib() > 400 and high_water_mib(2**22 + 1) is None
-    out = subprocess.run([sys.executable, "-c", CHILD_PEAKS], cwd=REPO_ROOT, check=True, capture_output=True, text=True,
-                         env={"PATH": "/usr/bin:/bin"})
-    inherited, own = map(float, out.stdout.split())
+    inherited, own = _printed(CHILD_PEAKS)
     assert inherited > 400 > 200 > own
 
 
@@ -119,13 +123,8 @@ print(kept, rss_mb() - before)
 def test_a_stage_reuses_freed_memory_at_the_heap_top_and_the_executor_returns_it() -> None:
     """After `import pipeline` a freed 8 MB block stays for the next allocation instead of being
     faulted in again (the trim threshold), until return_free_heap hands it back."""
-    def kept_and_after_trim(importing: str) -> list[float]:
-        out = subprocess.run([sys.executable, "-c", KEPT_MB, importing], cwd=REPO_ROOT, check=True, capture_output=True,
-                             text=True, env={"PATH": "/usr/bin:/bin"})
-        return [float(x) for x in out.stdout.split()]
-
-    control, _ = kept_and_after_trim("plain")
+    control, _ = _printed(KEPT_MB, "plain")
     if control > 6:
         pytest.skip(f"this C library keeps a freed 8 MB block by itself ({control:.1f} MB)")
-    kept, after_trim = kept_and_after_trim("pipeline")
+    kept, after_trim = _printed(KEPT_MB, "pipeline")
     assert kept > 6 and after_trim < 2
