@@ -8,7 +8,8 @@ objects as the guided step computes it, and in one pass over the batch) and ener
 chunked energy through the PyTorch path), energy_share (the chunked energy over the guided step at
 the largest batch), energy_share_one_pass and energy_share_torch, energy_chunk, energy_kernel
 (``compiled`` or ``torch``: what ``backbone.energy_kernel`` ran),
-batching_gain and batching_bound, rays.{build_s, per_s}, score.per_object_s with a breakdown,
+batching_gain and batching_bound, matmul_gflop_per_s.{blas, onednn} (a 2048^2 fp32 matmul through
+torch's BLAS and through oneDNN; the faster is the bound's rate), rays.{build_s, per_s}, score.per_object_s with a breakdown,
 score.{kept_reference_per_object_s, kept_reference_perceptual_s} (the same with the GT's perceptual
 features kept, as a sweep's later rows score), score.{perceptual_gflop, perceptual_floor_s} (the
 perceptual networks' GFLOP per object and the seconds they need at least at the matmul rate),
@@ -27,6 +28,7 @@ gain included) survive a host whose speed drifts between minutes.
 """
 from __future__ import annotations
 
+import functools
 import math
 import os
 import platform
@@ -50,6 +52,7 @@ from pipeline.experiment import Experiment
 from pipeline.graph import NOVEL, RENDER, method_config, observation_graph
 from stages.align_score import perceptual_metric
 from stages.backbones.base import Backbone, bf16_supported
+from stages.backbones.tiny.model import onednn_linear_available
 from stages.datasets.meshing import load_mesh
 from stages.decode import logits_to_mesh
 from stages.inputs import object_inputs
@@ -164,27 +167,64 @@ def energy_alone(cfg: DictConfig, likelihood, obs, logits: torch.Tensor, chunk: 
 
 
 def _gflop(fn) -> float:
-    """Matrix-multiply and convolution GFLOP of one call (torch's FLOP counter; elementwise
-    work such as norms and activations is not counted)."""
+    """Matrix-multiply and convolution GFLOP of one call (torch's FLOP counter, taught oneDNN's
+    linear layers by :func:`_count_onednn_linears`; elementwise work such as norms and
+    activations is not counted)."""
     from torch.utils.flop_counter import FlopCounterMode
+
+    _count_onednn_linears()
 
     with FlopCounterMode(display=False) as counter:
         fn()
     return counter.get_total_flops() / 1e9
 
 
-def matmul_peak_gflop_per_s(size: int = 2048, repeats: int = 5) -> float:
-    """The rate of a large fp32 matrix multiply on this machine: the practical compute ceiling
-    that the batching gain is measured against."""
+@functools.lru_cache(maxsize=1)
+def _count_onednn_linears() -> None:
+    """Register the FLOPs of oneDNN's linear layer (2 x rows x inputs x outputs, as for addmm)
+    with torch's FLOP counter, which counts only aten's products otherwise."""
+    if not onednn_linear_available():
+        return
+    from torch.utils.flop_counter import register_flop_formula
+
+    @register_flop_formula(torch.ops.mkldnn._linear_pointwise)
+    def _linear_flop(x_shape, w_shape, *args, out_shape=None, **kwargs) -> int:
+        return 2 * math.prod(x_shape[:-1]) * x_shape[-1] * w_shape[0]
+
+
+def matmul_rates(size: int = 2048, repeats: int = 5) -> dict[str, float | None]:
+    """GFLOP/s of a large fp32 matrix multiply on this machine through torch's BLAS (``a @ b``)
+    and through oneDNN (the linear layers' path under ``backbone.cpu_matmul=auto``; None where
+    this torch build has none). They differ by up to 2.3x: MKL, torch's BLAS on x86, runs
+    without AVX-512 on AMD CPUs, oneDNN's kernels do not ask the vendor."""
     a, b = torch.randn(size, size), torch.randn(size, size)
-    return 2 * size ** 3 / 1e9 / _median_time(lambda: a @ b, repeats)
+    flop = 2 * size ** 3 / 1e9
+    rates: dict[str, float | None] = {"blas": flop / _median_time(lambda: a @ b, repeats), "onednn": None}
+    if onednn_linear_available():
+        weight = b.t().contiguous()
+        rates["onednn"] = flop / _median_time(lambda: torch.ops.mkldnn._linear_pointwise(a, weight, None, "none", [], ""),
+                                              repeats)
+    return rates
+
+
+def matmul_peak_gflop_per_s(rates: dict[str, float | None]) -> float:
+    """The faster of :func:`matmul_rates`: the practical compute ceiling that the batching gain
+    and the perceptual networks' floor are measured against (oneDNN also runs the convolutions)."""
+    return max(rate for rate in rates.values() if rate is not None)
+
+
+def matmul_line(rates: dict[str, float | None]) -> str:
+    """The report's line for :func:`matmul_rates`."""
+    onednn = "none in this torch build" if rates["onednn"] is None else f"{rates['onednn']:.0f} GFLOP/s"
+    return (f"2048^2 fp32 matmul: torch's BLAS {rates['blas']:.0f} GFLOP/s, oneDNN {onednn} "
+            "(backbone.cpu_matmul=auto runs the velocity network's linear layers through oneDNN where it has one)")
 
 
 def _op_category(name: str) -> str:
     """Which kind of work an aten operator is, for the profile of a guided step."""
     if "scaled_dot_product" in name or "attention" in name:
         return "attention"
-    if name in ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm") or "convolution" in name:
+    if name in ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "mkldnn::_linear_pointwise") or "convolution" in name:
         return "matmul_conv"
     if name in ("aten::copy_", "aten::fill_", "aten::zero_", "aten::clone", "aten::cat", "aten::contiguous"):
         return "copies"
@@ -192,7 +232,7 @@ def _op_category(name: str) -> str:
 
 
 def op_shares(fn, repeats: int = 3) -> dict[str, float]:
-    """Share of the self CPU time of aten operators per kind (matmul/conv, attention,
+    """Share of the self CPU time of aten (and oneDNN) operators per kind (matmul/conv, attention,
     elementwise and norms, copies) over ``repeats`` calls under torch's profiler: what the
     time goes to, hence what a larger batch can and cannot amortise."""
     from torch.profiler import ProfilerActivity, profile
@@ -203,7 +243,7 @@ def op_shares(fn, repeats: int = 3) -> dict[str, float]:
             fn()
     totals: dict[str, float] = {}
     for event in prof.key_averages():
-        if event.key.startswith("aten::"):
+        if event.key.startswith(("aten::", "mkldnn::")):
             kind = _op_category(event.key)
             totals[kind] = totals.get(kind, 0.0) + event.self_cpu_time_total
     whole = sum(totals.values()) or 1.0
@@ -459,6 +499,7 @@ def to_markdown(result: dict) -> str:
               f"{result['score']['perceptual_floor_s']:.2f} s at the matmul rate below",
               f"per-object batch-30 vs batch-1 step time: {result['batching_gain']:.3f} (best possible at the "
               f"{bound['matmul_peak_gflop_per_s']:.0f} GFLOP/s of a 2048^2 fp32 matmul: {bound['best_possible_gain']:.3f})",
+              matmul_line(result["matmul_gflop_per_s"]),
               _bfloat16_line(result), _table2_line(result), default_run_line(result),
               "", "Share of a guided step's operator time by kind (torch profiler, self time of aten ops):", "",
               "| batch | " + " | ".join(kinds) + " |", "|---|" + "---|" * len(kinds)]
@@ -497,7 +538,8 @@ def main(cfg: DictConfig) -> None:
     result["energy_share_torch"] = big["energy_torch_s"] / big["guided_s"]
     one = result["step"][str(min(cfg.bench.batches))]
     result["batching_gain"] = (big["guided_s"] / max(cfg.bench.batches)) / one["guided_s"]
-    peak = matmul_peak_gflop_per_s()
+    result["matmul_gflop_per_s"] = matmul_rates()
+    peak = matmul_peak_gflop_per_s(result["matmul_gflop_per_s"])
     result["batching_bound"] = batching_bound(result["step"], peak)
     result["bfloat16"] = bfloat16_costs(cfg, inputs, max(cfg.bench.batches), cfg.bench.repeats, big)
     result["rays"] = result_rays

@@ -102,6 +102,7 @@ def test_unknown_group_option_fails():
                                           ("guidance.fill_min_views=0", "guidance.fill_min_views"),
                                           ("backbone.energy_chunk=-2", "backbone.energy_chunk"),
                                           ("backbone.energy_kernel=fast", "backbone.energy_kernel"),
+                                          ("backbone.cpu_matmul=fast", "backbone.cpu_matmul"),
                                           ("sampler.checkpoints=-1", "sampler.checkpoints"),
                                           ("sampler.ensemble=0", "sampler.ensemble"),
                                           ("sampler.ensemble=1.5", "sampler.ensemble"),

@@ -5,9 +5,10 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from pipeline.bench import (cpu_description, cpu_line, cpu_model, default_run_line, energy_alone, interleaved_medians,
-                            timed_pipeline)
+from pipeline.bench import (_gflop, cpu_description, cpu_line, cpu_model, default_run_line, energy_alone,
+                            interleaved_medians, matmul_line, matmul_peak_gflop_per_s, timed_pipeline)
 from stages.backbones.base import bf16_supported
+from stages.backbones.tiny.model import dense, onednn_linear_available
 from stages.guidance.likelihoods import Rays, SubvoxelLikelihood
 from stages.guidance.ray_likelihood import BatchedRayObservations, ray_nll
 from tests.guidance.test_ray_likelihood import random_rays
@@ -67,3 +68,22 @@ def test_the_default_run_line_gives_its_time_and_peak_or_says_how_to_measure_it(
     line = default_run_line({"default_run": {"cold_s": 251.6, "peak_rss_mb": 1763.5}})
     assert line == "default run from an empty store (renders included): 252 s, peak RSS of its process 1764 MiB"
     assert default_run_line({"default_run": {"cold_s": 9.0, "peak_rss_mb": None}}).endswith("not readable here (no /proc)")
+
+
+@pytest.mark.skipif(not onednn_linear_available(), reason="this torch build runs no oneDNN linear layers")
+def test_the_flop_count_is_the_same_through_onednn_and_blas():
+    """The FLOP counter counts oneDNN's linear layers as aten's addmm: the step's GFLOP (and the
+    batching bound built on them) do not depend on the path the products take."""
+    h, weight, bias = torch.randn(50, 24), torch.randn(40, 24), torch.randn(40)
+    with torch.no_grad():
+        through_onednn = _gflop(lambda: dense(h, weight, bias, True))
+        through_blas = _gflop(lambda: dense(h, weight, bias, False))
+    assert through_onednn == through_blas == pytest.approx(2 * 50 * 24 * 40 / 1e9)
+
+
+def test_the_matmul_ceiling_is_the_faster_path_and_the_report_names_both():
+    """The bound's rate is the faster of the two paths; a build without oneDNN says so."""
+    assert matmul_peak_gflop_per_s({"blas": 160.0, "onednn": 380.0}) == 380.0
+    assert matmul_peak_gflop_per_s({"blas": 160.0, "onednn": None}) == 160.0
+    assert "torch's BLAS 160 GFLOP/s, oneDNN 380 GFLOP/s" in matmul_line({"blas": 160.0, "onednn": 380.0})
+    assert "oneDNN none in this torch build" in matmul_line({"blas": 160.0, "onednn": None})

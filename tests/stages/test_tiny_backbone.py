@@ -3,11 +3,12 @@ from __future__ import annotations
 
 import time
 
+import pytest
 import torch
 
 from stages.backbones.base import ViewBatch, cfg_combine, grid_to_tokens, time_grid, tokens_to_grid
-from stages.backbones.tiny.backbone import DEFAULT_WEIGHTS, TinyBackbone
-from stages.backbones.tiny.model import FlowDiT, TinyConfig
+from stages.backbones.tiny.backbone import DEFAULT_WEIGHTS, TinyBackbone, TinySpec
+from stages.backbones.tiny.model import VAE, FlowDiT, Linear, TinyConfig, onednn_linear_available, use_onednn
 from stages.rendering.cameras import orbit_camera
 
 
@@ -120,6 +121,28 @@ def test_inference_self_attention_equals_the_module():
     assert torch.equal(traced, attn(hg, hg, hg, need_weights=False)[0]) and traced.grad_fn is not None
 
 
+def test_inference_attention_equals_scaled_dot_product_attention():
+    """Without autograd on the CPU, attention is three batched products: the values of
+    ``scaled_dot_product_attention`` to float rounding, for keys and values as the
+    cross-attention slices them from one projection (not contiguous) and with fewer keys than
+    queries; with autograd it is ``scaled_dot_product_attention`` itself."""
+    from stages.backbones.tiny.model import attend
+
+    g = torch.Generator().manual_seed(0)
+    q = torch.randn(3, 4, 10, 8, generator=g) * 2
+    k, v = torch.randn(2, 3, 4, 7, 8, generator=g).unbind(0)
+    kv = torch.randn(3, 7, 2, 4, 8, generator=g).permute(2, 0, 3, 1, 4)
+    for keys, values in ((k, v), (kv[0], kv[1])):
+        with torch.no_grad():
+            fast = attend(q, keys, values)
+        expected = torch.nn.functional.scaled_dot_product_attention(q, keys, values)
+        torch.testing.assert_close(fast, expected, rtol=1e-5, atol=1e-6)
+    qg = q.clone().requires_grad_(True)
+    traced = attend(qg, k, v)
+    assert traced.grad_fn is not None
+    assert torch.equal(traced, torch.nn.functional.scaled_dot_product_attention(qg, k, v))
+
+
 def test_conditioning_keeps_its_keys_values_and_cfg_pair_only_without_autograd():
     """A sampler's later steps reuse the image tokens' key-value projections and the CFG pair
     kept on the conditioning: the same velocity bit for bit; with autograd nothing is kept."""
@@ -139,6 +162,57 @@ def test_conditioning_keeps_its_keys_values_and_cfg_pair_only_without_autograd()
     traced = backbone.velocity({"shape": x["shape"].requires_grad_(True)}, t, traced_cond, cfg_strength=2.0)["shape"]
     assert traced_cond.memo == {} and traced.grad_fn is not None
     torch.testing.assert_close(traced, first, rtol=1e-4, atol=1e-5)
+
+
+def _perturbed(cpu_matmul: str) -> TinyBackbone:
+    """A random tiny backbone whose adaLN-zero layers are not zero (its velocity is not 0)."""
+    torch.manual_seed(0)
+    cfg = TinyConfig()
+    backbone = TinyBackbone(VAE(cfg), FlowDiT(cfg), torch.zeros(cfg.channels), torch.ones(cfg.channels),
+                            cpu_matmul=cpu_matmul)
+    with torch.no_grad():
+        for weight in backbone.flow.parameters():
+            weight.normal_(0.0, 0.05)
+    return backbone
+
+
+@pytest.mark.skipif(not onednn_linear_available(), reason="this torch build runs no oneDNN linear layers")
+def test_onednn_products_equal_blas_and_keep_autograd():
+    """``backbone.cpu_matmul=auto`` multiplies every linear layer of the velocity network
+    through oneDNN on the CPU (the operator is called, once per layer and MLP chunk), with the
+    velocity of torch's BLAS path to float rounding; with autograd on, the layers are
+    ``F.linear`` (oneDNN's operator has no backward) and gradients flow."""
+    from torch.profiler import profile
+
+    fast, plain = _perturbed("auto"), _perturbed("blas")
+    assert all(m.onednn for m in fast.flow.modules() if isinstance(m, Linear))
+    assert not any(m.onednn for m in plain.flow.modules() if isinstance(m, Linear))
+    x, t = {"shape": torch.randn(3, 512, 8)}, torch.tensor([0.4])
+    with torch.no_grad():
+        cond_fast, cond_plain = fast.condition(_views(3)), plain.condition(_views(3))
+        with profile() as prof:
+            v_fast = fast.velocity(x, t, cond_fast, cfg_strength=2.0)["shape"]
+        v_plain = plain.velocity(x, t, cond_plain, cfg_strength=2.0)["shape"]
+    calls = sum(e.count for e in prof.key_averages() if e.key == "mkldnn::_linear_pointwise")
+    assert calls >= 8 * fast.cfg.depth and v_fast.abs().max() > 0.1
+    torch.testing.assert_close(v_fast, v_plain, rtol=1e-4, atol=1e-5)
+    xs = x["shape"].clone().requires_grad_(True)
+    traced = fast.velocity({"shape": xs}, t, fast.condition(_views(3)), cfg_strength=2.0)["shape"]
+    (grad,) = torch.autograd.grad(traced.square().sum(), xs)
+    assert torch.isfinite(grad).all() and grad.abs().max() > 0
+    torch.testing.assert_close(traced.detach(), v_plain, rtol=1e-4, atol=1e-5)
+
+
+def test_cpu_matmul_choices_are_checked_before_any_work():
+    """``blas`` never uses oneDNN, ``auto`` only on a CPU where it runs, and ``onednn`` off the
+    CPU or an unknown choice is refused, naming the key, when the backbone's spec is built."""
+    assert use_onednn("blas", "cpu") is False
+    assert use_onednn("auto", "cpu") is onednn_linear_available()
+    assert use_onednn("auto", "cuda") is False
+    with pytest.raises(ValueError, match="cpu_matmul=onednn.*not the CPU"):
+        use_onednn("onednn", "cuda")
+    with pytest.raises(ValueError, match="cpu_matmul='fast'"):
+        TinySpec(cpu_matmul="fast")
 
 
 def test_conditioning_in_chunks_equals_one_forward_per_view():

@@ -11,7 +11,7 @@ import torch.nn.functional as F
 
 from stages.backbones.base import (DTYPES, Backbone, BackboneSpec, Latent, ViewBatch, autocast_context, cfg_active,
                                    cfg_combine, check_dtype)
-from stages.backbones.tiny.model import VAE, Conditioning, FlowDiT, TinyConfig
+from stages.backbones.tiny.model import VAE, Conditioning, FlowDiT, TinyConfig, use_onednn
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 DEFAULT_WEIGHTS = WEIGHTS_DIR / "tiny.safetensors"
@@ -55,20 +55,23 @@ class TinyBackbone(Backbone):
     name = "tiny"
 
     def __init__(self, vae: VAE, flow: FlowDiT, latent_mean: torch.Tensor, latent_std: torch.Tensor,
-                 device: str = "cpu", dtype: str = "float32"):
+                 device: str = "cpu", dtype: str = "float32", cpu_matmul: str = "auto"):
         self.dtype = DTYPES[dtype]
         self.vae, self.flow = vae.eval().to(device), flow.eval().to(device)
         for module in (self.vae, self.flow):
             module.requires_grad_(False)
+        self.flow.use_onednn(use_onednn(cpu_matmul, device))
         self.cfg: TinyConfig = flow.cfg
         self.latent_resolution, self.latent_channels, self.grid_resolution = self.cfg.latent, self.cfg.channels, self.cfg.grid
         self.device = torch.device(device)
         self.mean, self.std = latent_mean.to(device), latent_std.to(device)
 
     @classmethod
-    def load(cls, path: str | Path = DEFAULT_WEIGHTS, device: str = "cpu", dtype: str = "float32") -> "TinyBackbone":
+    def load(cls, path: str | Path = DEFAULT_WEIGHTS, device: str = "cpu", dtype: str = "float32",
+             cpu_matmul: str = "auto") -> "TinyBackbone":
         """Load shipped weights (safetensors: no pickle, nothing executed on load); a ``dtype``
-        other than float32 runs the velocity network and the decoder under autocast (outputs float32)."""
+        other than float32 runs the velocity network and the decoder under autocast (outputs
+        float32); ``cpu_matmul`` picks the velocity network's CPU products (:func:`use_onednn`)."""
         from safetensors.torch import load_file
 
         path = Path(path)
@@ -79,7 +82,7 @@ class TinyBackbone(Backbone):
         vae, flow = VAE(cfg), FlowDiT(cfg)
         vae.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("vae.")})
         flow.load_state_dict({k[5:]: v for k, v in tensors.items() if k.startswith("flow.")})
-        return cls(vae, flow, tensors["latent_mean"], tensors["latent_std"], device, dtype)
+        return cls(vae, flow, tensors["latent_mean"], tensors["latent_std"], device, dtype, cpu_matmul)
 
     @classmethod
     def random(cls, seed: int = 0, cfg: TinyConfig | None = None) -> "TinyBackbone":
@@ -182,12 +185,20 @@ class TinySpec(BackboneSpec):
     Fields: those of :class:`BackboneSpec`; ``weights`` None means the shipped file;
     ``dtype`` float32 (default) or bfloat16 (the velocity network and the decoder under autocast;
     refused on a device without native bfloat16; its samples differ, so the fingerprint holds it).
+    ``cpu_matmul`` auto (default), onednn or blas: the velocity network's linear layers on the
+    CPU through oneDNN or torch's BLAS (:func:`~stages.backbones.tiny.model.use_onednn`; equal
+    to float rounding, so no cache key holds it).
     """
 
     name: str = "tiny"
     batch_size: int = 30
     attention_layer: int = 2
     dtype: str = "float32"
+    cpu_matmul: str = "auto"
+
+    def __post_init__(self) -> None:
+        """Refuse an unknown ``cpu_matmul``, or ``onednn`` where it cannot run, before any work."""
+        use_onednn(self.cpu_matmul, self.device)
 
     @property
     def path(self) -> Path:
@@ -222,4 +233,4 @@ class TinySpec(BackboneSpec):
 
     def load(self) -> TinyBackbone:
         """The loaded model."""
-        return TinyBackbone.load(self.path, device=self.device, dtype=self.dtype)
+        return TinyBackbone.load(self.path, device=self.device, dtype=self.dtype, cpu_matmul=self.cpu_matmul)

@@ -8,6 +8,7 @@ conditioning is camera-aware (the view's pose is part of the conditioning).
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, asdict, field
 from typing import Callable
@@ -144,7 +145,7 @@ class CrossAttention(nn.Module):
     def __init__(self, width: int, heads: int):
         super().__init__()
         self.heads = heads
-        self.q, self.kv, self.out = nn.Linear(width, width), nn.Linear(width, 2 * width), nn.Linear(width, width)
+        self.q, self.kv, self.out = Linear(width, width), Linear(width, 2 * width), Linear(width, width)
 
     def forward(self, x: torch.Tensor, cond: "Conditioning",
                 want_weights: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -156,11 +157,28 @@ class CrossAttention(nn.Module):
         kv = cond.cached(self, lambda: self.kv(cond.tokens))
         k, v = kv.view(B, cond.tokens.shape[1], 2, h, W // h).permute(2, 0, 3, 1, 4)
         if not want_weights:
-            y = F.scaled_dot_product_attention(q, k, v)
+            y = attend(q, k, v)
             return self.out(y.transpose(1, 2).reshape(B, N, W)), None
         attn = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(W // h), dim=-1)
         y = (attn @ v).transpose(1, 2).reshape(B, N, W)
         return self.out(y), attn.mean(dim=1)
+
+
+def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Attention of queries (B, H, N, d) to keys and values (B, H, M, d): softmax(q k^T / sqrt(d)) v.
+
+    Inference on CPU (:func:`cpu_inference`) as three batched products (baddbmm, softmax, bmm):
+    with this model's 64 tokens a side, a guided step at batch 30 took 0.152 against 0.160 s
+    and an unguided one 0.084 against 0.096 s with ``scaled_dot_product_attention``, whose CPU
+    kernel is blocked for long sequences (docs/benchmarks.md); equal to it to float rounding.
+    Otherwise ``scaled_dot_product_attention``.
+    """
+    if not cpu_inference(q):
+        return F.scaled_dot_product_attention(q, k, v)
+    B, H, N, d = q.shape
+    scores = torch.baddbmm(q.new_empty(1), q.reshape(B * H, N, d), k.reshape(B * H, -1, d).transpose(1, 2),
+                           beta=0.0, alpha=1.0 / math.sqrt(d))
+    return torch.bmm(scores.softmax(dim=-1), v.reshape(B * H, -1, d)).view(B, H, N, d)
 
 
 MLP_CHUNK_ROWS = 1024
@@ -187,39 +205,95 @@ def cpu_inference(h: torch.Tensor) -> bool:
     return not torch.is_grad_enabled() and h.is_cpu and not torch.is_autocast_enabled("cpu")
 
 
-def token_mlp(mlp: nn.Sequential, h: torch.Tensor) -> torch.Tensor:
+CPU_MATMULS = ("auto", "onednn", "blas")
+"""``backbone.cpu_matmul``: how the velocity network's linear layers multiply on the CPU."""
+
+
+@functools.lru_cache(maxsize=1)
+def onednn_linear_available() -> bool:
+    """Whether this torch build runs a float32 linear layer through oneDNN on the CPU (its
+    ``mkldnn::_linear_pointwise`` operator, the one torch.compile's CPU code calls), checked
+    once on a small product against ``F.linear``. Torch's own float32 matrix products go to
+    its BLAS (MKL on x86), which on AMD CPUs runs without AVX-512: 160-170 against 380
+    GFLOP/s for oneDNN on a 2-core AMD EPYC (docs/benchmarks.md)."""
+    if not torch.backends.mkldnn.is_available():
+        return False
+    x, w, b = torch.linspace(-1, 1, 24).view(3, 8), torch.linspace(-2, 2, 32).view(4, 8), torch.linspace(0, 1, 4)
+    try:
+        got = torch.ops.mkldnn._linear_pointwise(x, w, b, "none", [], "")
+    except (AttributeError, RuntimeError):
+        return False
+    return bool(torch.allclose(got, F.linear(x, w, b), rtol=1e-5, atol=1e-5))
+
+
+def use_onednn(choice: str, device: str | torch.device) -> bool:
+    """Whether ``backbone.cpu_matmul`` = ``choice`` runs the velocity network's linear layers
+    through oneDNN: ``auto`` on a CPU where oneDNN runs them, ``onednn`` there or a ValueError
+    saying why not, ``blas`` never (torch's BLAS, as before 0.8.4). Equal to float rounding."""
+    if choice not in CPU_MATMULS:
+        raise ValueError(f"backbone.cpu_matmul={choice!r}: must be one of {CPU_MATMULS}")
+    on_cpu = torch.device(device).type == "cpu"
+    if choice == "onednn" and not (on_cpu and onednn_linear_available()):
+        where = "this torch build cannot run oneDNN's linear layers" if on_cpu else f"backbone.device={device} is not the CPU"
+        raise ValueError(f"backbone.cpu_matmul=onednn: {where} (use auto or blas)")
+    return choice != "blas" and on_cpu and onednn_linear_available()
+
+
+def dense(h: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, onednn: bool) -> torch.Tensor:
+    """``F.linear(h, weight, bias)``; through oneDNN when ``onednn`` and ``h`` is float32 on the
+    inference path (:func:`cpu_inference`: the operator has no backward, so training and
+    gradients through the network keep ``F.linear``)."""
+    if onednn and h.dtype == torch.float32 and cpu_inference(h):
+        return torch.ops.mkldnn._linear_pointwise(h, weight, bias, "none", [], "")
+    return F.linear(h, weight, bias)
+
+
+class Linear(nn.Linear):
+    """``nn.Linear`` (the same parameters and state-dict keys) whose CPU inference can multiply
+    through oneDNN (:func:`dense`); ``onednn`` is set by :meth:`FlowDiT.use_onednn`."""
+
+    onednn = False
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        """The layer's output (:func:`dense`)."""
+        return dense(h, self.weight, self.bias, self.onednn)
+
+
+def token_mlp(mlp: nn.Sequential, h: torch.Tensor, onednn: bool = False) -> torch.Tensor:
     """The block's MLP (Linear, tanh GELU, Linear) on tokens (B, N, W).
 
     Inference on CPU (:func:`cpu_inference`) runs it MLP_CHUNK_ROWS token rows at a time
     with the sigmoid-form GELU: the MLP at batch 60 (a CFG step of 30 objects) took 9 ms
-    against 17 ms as one pass on a 2-core AMD EPYC (docs/benchmarks.md), equal to float rounding.
+    against 17 ms as one pass on a 2-core AMD EPYC (docs/benchmarks.md), equal to float rounding;
+    its products through oneDNN when ``onednn`` (:func:`dense`).
     """
     if not cpu_inference(h):
         return mlp(h)
     first, last = mlp[0], mlp[2]
     rows = h.reshape(-1, h.shape[-1])
-    chunks = [torch.addmm(last.bias, tanh_gelu(torch.addmm(first.bias, part, first.weight.t())), last.weight.t())
+    chunks = [dense(tanh_gelu(dense(part, first.weight, first.bias, onednn)), last.weight, last.bias, onednn)
               for part in rows.split(MLP_CHUNK_ROWS)]
     return (chunks[0] if len(chunks) == 1 else torch.cat(chunks)).view(*h.shape[:-1], last.out_features)
 
 
-def token_self_attention(attn: nn.MultiheadAttention, h: torch.Tensor) -> torch.Tensor:
+def token_self_attention(attn: nn.MultiheadAttention, h: torch.Tensor, onednn: bool = False) -> torch.Tensor:
     """Self-attention of tokens (B, N, W) with the module's weights.
 
-    Inference on CPU (:func:`cpu_inference`) projects queries, keys and values in one addmm and
-    attends with ``scaled_dot_product_attention``: at batch 60 (a CFG step of 30 objects) 5.4-6.0
-    ms a block against 9.8-10.3 ms for ``nn.MultiheadAttention``'s own inference path, whose
-    bias-and-rescale reshuffle of the projections alone cost 2.7 ms (docs/benchmarks.md); equal
-    to it to float rounding. Otherwise the module as it is.
+    Inference on CPU (:func:`cpu_inference`) projects queries, keys and values in one product
+    (through oneDNN when ``onednn``, :func:`dense`) and attends with :func:`attend`: at batch 60
+    (a CFG step of 30 objects) 5.4-6.0 ms a block against 9.8-10.3 ms for
+    ``nn.MultiheadAttention``'s own inference path, whose bias-and-rescale reshuffle of the
+    projections alone cost 2.7 ms (docs/benchmarks.md); equal to it to float rounding.
+    Otherwise the module as it is.
     """
     if not cpu_inference(h):
         return attn(h, h, h, need_weights=False)[0]
     B, N, W = h.shape
     heads = attn.num_heads
-    qkv = torch.addmm(attn.in_proj_bias, h.reshape(-1, W), attn.in_proj_weight.t())
+    qkv = dense(h.reshape(-1, W), attn.in_proj_weight, attn.in_proj_bias, onednn)
     q, k, v = qkv.view(B, N, 3, heads, W // heads).permute(2, 0, 3, 1, 4).unbind(0)
-    y = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(B * N, W)
-    return torch.addmm(attn.out_proj.bias, y, attn.out_proj.weight.t()).view(B, N, W)
+    y = attend(q, k, v).transpose(1, 2).reshape(B * N, W)
+    return dense(y, attn.out_proj.weight, attn.out_proj.bias, onednn).view(B, N, W)
 
 
 class DiTBlock(nn.Module):
@@ -232,19 +306,20 @@ class DiTBlock(nn.Module):
         self.norm2 = nn.LayerNorm(width)
         self.cross = CrossAttention(width, heads)
         self.norm3 = nn.LayerNorm(width, elementwise_affine=False)
-        self.mlp = nn.Sequential(nn.Linear(width, 4 * width), nn.GELU(approximate="tanh"), nn.Linear(4 * width, width))
-        self.ada = nn.Sequential(nn.SiLU(), nn.Linear(width, 6 * width))
+        self.mlp = nn.Sequential(Linear(width, 4 * width), nn.GELU(approximate="tanh"), Linear(4 * width, width))
+        self.ada = nn.Sequential(nn.SiLU(), Linear(width, 6 * width))
+        self.onednn = False  # the self-attention's and the MLP's products through oneDNN (FlowDiT.use_onednn)
         nn.init.zeros_(self.ada[1].weight)
         nn.init.zeros_(self.ada[1].bias)
 
     def forward(self, x, c, cond: "Conditioning", want_weights: bool):
         s1, b1, g1, s2, b2, g2 = self.ada(c)[:, None].chunk(6, dim=-1)
         h = self.norm1(x) * (1 + s1) + b1
-        x = x + g1 * token_self_attention(self.attn, h)
+        x = x + g1 * token_self_attention(self.attn, h, self.onednn)
         y, weights = self.cross(self.norm2(x), cond, want_weights)
         x = x + y
         h = self.norm3(x) * (1 + s2) + b2
-        return x + g2 * token_mlp(self.mlp, h), weights
+        return x + g2 * token_mlp(self.mlp, h, self.onednn), weights
 
 
 @dataclass
@@ -293,23 +368,30 @@ class FlowDiT(nn.Module):
         self.n_side = cfg.latent // P
         n_tokens = self.n_side ** 3
         self.image = ImageEncoder(cfg)
-        self.point_mlp = nn.Sequential(nn.Linear(cfg.feat + 4, 24), nn.GELU())
-        self.proj_in = nn.Linear(24 * cfg.sub ** 3, W)
-        self.x_in = nn.Linear(C * P ** 3, W)
+        self.point_mlp = nn.Sequential(Linear(cfg.feat + 4, 24), nn.GELU())
+        self.proj_in = Linear(24 * cfg.sub ** 3, W)
+        self.x_in = Linear(C * P ** 3, W)
         self.pos = nn.Parameter(torch.randn(1, n_tokens, W) * 0.02)
-        self.t_mlp = nn.Sequential(nn.Linear(W, W), nn.SiLU(), nn.Linear(W, W))
-        self.g_mlp = nn.Sequential(nn.Linear(W + 3, W), nn.SiLU(), nn.Linear(W, W))
+        self.t_mlp = nn.Sequential(Linear(W, W), nn.SiLU(), Linear(W, W))
+        self.g_mlp = nn.Sequential(Linear(W + 3, W), nn.SiLU(), Linear(W, W))
         self.null_proj = nn.Parameter(torch.zeros(1, n_tokens, W))
         self.null_tokens = nn.Parameter(torch.randn(1, (cfg.image // 8) ** 2, W) * 0.02)
         self.null_glob = nn.Parameter(torch.zeros(1, W))
         self.blocks = nn.ModuleList([DiTBlock(W, cfg.heads) for _ in range(cfg.depth)])
         self.norm_out = nn.LayerNorm(W, elementwise_affine=False)
-        self.ada_out = nn.Sequential(nn.SiLU(), nn.Linear(W, 2 * W))
-        self.out = nn.Linear(W, C * P ** 3)
+        self.ada_out = nn.Sequential(nn.SiLU(), Linear(W, 2 * W))
+        self.out = Linear(W, C * P ** 3)
         for layer in (self.ada_out[1], self.out):
             nn.init.zeros_(layer.weight)
             nn.init.zeros_(layer.bias)
         self.register_buffer("points", self._sample_points(), persistent=False)
+
+    def use_onednn(self, onednn: bool) -> None:
+        """Run every linear layer's CPU inference through oneDNN, or through torch's BLAS
+        (:func:`use_onednn` decides which; equal to float rounding)."""
+        for module in self.modules():
+            if isinstance(module, (Linear, DiTBlock)):
+                module.onednn = onednn
 
     def _sample_points(self) -> torch.Tensor:
         """Canonical sample points, ordered (token, sub-point): (n_tokens * sub^3, 3)."""
