@@ -104,9 +104,10 @@ def test_inference_mlp_in_chunks_equals_the_modules(monkeypatch):
 
 
 def test_inference_self_attention_equals_the_module():
-    """Without autograd the block's self-attention projects with one addmm and attends with
-    scaled_dot_product_attention: the module's values to float rounding; with autograd it is
-    the module itself."""
+    """Without autograd the block's self-attention projects with one product and attends with
+    batched products: the module's values to float rounding; with autograd through frozen
+    weights the same path gives the module's gradient, through BLAS or oneDNN; with autograd
+    through trainable weights it is the module itself."""
     from stages.backbones.tiny.model import DiTBlock, token_self_attention
 
     torch.manual_seed(0)
@@ -119,6 +120,13 @@ def test_inference_self_attention_equals_the_module():
     hg = h.clone().requires_grad_(True)
     traced = token_self_attention(attn, hg)
     assert torch.equal(traced, attn(hg, hg, hg, need_weights=False)[0]) and traced.grad_fn is not None
+    attn.requires_grad_(False)  # frozen weights, gradients to the input: the same path, differentiable
+    for onednn in (False, True) if onednn_linear_available() else (False,):
+        hf = h.clone().requires_grad_(True)
+        (grad,) = torch.autograd.grad(token_self_attention(attn, hf, onednn).square().sum(), hf)
+        hm = h.clone().requires_grad_(True)
+        (expected_grad,) = torch.autograd.grad(attn(hm, hm, hm, need_weights=False)[0].square().sum(), hm)
+        torch.testing.assert_close(grad, expected_grad, rtol=1e-4, atol=1e-5)
 
 
 def test_inference_attention_equals_scaled_dot_product_attention():
@@ -176,31 +184,64 @@ def _perturbed(cpu_matmul: str) -> TinyBackbone:
     return backbone
 
 
-@pytest.mark.skipif(not onednn_linear_available(), reason="this torch build runs no oneDNN linear layers")
-def test_onednn_products_equal_blas_and_keep_autograd():
-    """``backbone.cpu_matmul=auto`` multiplies every linear layer of the velocity network
-    through oneDNN on the CPU (the operator is called, once per layer and MLP chunk), with the
-    velocity of torch's BLAS path to float rounding; with autograd on, the layers are
-    ``F.linear`` (oneDNN's operator has no backward) and gradients flow."""
+def _onednn_calls(fn) -> tuple[object, int]:
+    """``fn()`` and how many times it called oneDNN's linear operator, forward and backward."""
     from torch.profiler import profile
 
+    with profile() as prof:
+        out = fn()
+    return out, sum(e.count for e in prof.key_averages() if e.key == "mkldnn::_linear_pointwise")
+
+
+@pytest.mark.skipif(not onednn_linear_available(), reason="this torch build runs no oneDNN linear layers")
+def test_onednn_products_equal_blas_without_and_with_autograd():
+    """``backbone.cpu_matmul=auto`` multiplies every linear layer of the velocity network
+    through oneDNN on the CPU: the velocity of torch's BLAS path to float rounding without
+    autograd, and with autograd through the frozen weights (guidance through the network) the
+    same velocity and the same gradient to the input, oneDNN's operator also in the backward."""
     fast, plain = _perturbed("auto"), _perturbed("blas")
     assert all(m.onednn for m in fast.flow.modules() if isinstance(m, Linear))
     assert not any(m.onednn for m in plain.flow.modules() if isinstance(m, Linear))
-    x, t = {"shape": torch.randn(3, 512, 8)}, torch.tensor([0.4])
+    x, t = torch.randn(3, 512, 8), torch.tensor([0.4])
     with torch.no_grad():
         cond_fast, cond_plain = fast.condition(_views(3)), plain.condition(_views(3))
-        with profile() as prof:
-            v_fast = fast.velocity(x, t, cond_fast, cfg_strength=2.0)["shape"]
-        v_plain = plain.velocity(x, t, cond_plain, cfg_strength=2.0)["shape"]
-    calls = sum(e.count for e in prof.key_averages() if e.key == "mkldnn::_linear_pointwise")
-    assert calls >= 8 * fast.cfg.depth and v_fast.abs().max() > 0.1
+        v_fast, calls = _onednn_calls(lambda: fast.velocity({"shape": x}, t, cond_fast, cfg_strength=2.0)["shape"])
+        v_plain, none = _onednn_calls(lambda: plain.velocity({"shape": x}, t, cond_plain, cfg_strength=2.0)["shape"])
+    assert calls >= 8 * fast.cfg.depth and none == 0 and v_fast.abs().max() > 0.1
     torch.testing.assert_close(v_fast, v_plain, rtol=1e-4, atol=1e-5)
-    xs = x["shape"].clone().requires_grad_(True)
-    traced = fast.velocity({"shape": xs}, t, fast.condition(_views(3)), cfg_strength=2.0)["shape"]
-    (grad,) = torch.autograd.grad(traced.square().sum(), xs)
-    assert torch.isfinite(grad).all() and grad.abs().max() > 0
-    torch.testing.assert_close(traced.detach(), v_plain, rtol=1e-4, atol=1e-5)
+
+    def traced(backbone: TinyBackbone) -> tuple[torch.Tensor, torch.Tensor]:
+        xs = x.clone().requires_grad_(True)
+        v = backbone.velocity({"shape": xs}, t, backbone.condition(_views(3)), cfg_strength=2.0)["shape"]
+        return v.detach(), torch.autograd.grad(v.square().sum(), xs)[0]
+
+    (v_traced, grad_fast), traced_calls = _onednn_calls(lambda: traced(fast))
+    v_blas, grad_plain = traced(plain)
+    # the backward: per block the self-attention's two products, the cross-attention's query
+    # and output, the MLP's two (the rest of the forward does not depend on the input)
+    assert traced_calls >= calls + 6 * fast.cfg.depth, "the backward multiplies through oneDNN too"
+    torch.testing.assert_close(v_traced, v_blas, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(grad_fast, grad_plain, rtol=1e-4, atol=1e-5)
+    assert grad_fast.abs().max() > 0
+
+
+@pytest.mark.skipif(not onednn_linear_available(), reason="this torch build runs no oneDNN linear layers")
+def test_trainable_weights_keep_torchs_linear_layer():
+    """Training (weights that require gradients) keeps ``F.linear``: oneDNN's operator has no
+    backward for the weights, so it is never called and the weights get their gradients."""
+    torch.manual_seed(0)
+    layer = Linear(8, 4)
+    layer.onednn = True
+    h = torch.randn(5, 8, requires_grad=True)
+    out, calls = _onednn_calls(lambda: layer(h))
+    out.sum().backward()
+    assert calls == 0 and layer.weight.grad is not None and h.grad is not None
+    torch.testing.assert_close(out, torch.nn.functional.linear(h, layer.weight, layer.bias))
+    layer.requires_grad_(False)
+    frozen, frozen_calls = _onednn_calls(lambda: layer(h))
+    (grad,) = torch.autograd.grad(frozen.sum(), h)
+    assert frozen_calls == 1 and frozen.grad_fn is not None
+    torch.testing.assert_close(grad, layer.weight.sum(dim=0).expand(5, 8))
 
 
 def test_cpu_matmul_choices_are_checked_before_any_work():

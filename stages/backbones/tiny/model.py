@@ -228,8 +228,9 @@ def onednn_linear_available() -> bool:
 
 def use_onednn(choice: str, device: str | torch.device) -> bool:
     """Whether ``backbone.cpu_matmul`` = ``choice`` runs the velocity network's linear layers
-    through oneDNN: ``auto`` on a CPU where oneDNN runs them, ``onednn`` there or a ValueError
-    saying why not, ``blas`` never (torch's BLAS, as before 0.8.4). Equal to float rounding."""
+    (with frozen weights: sampling, and guidance through the network) through oneDNN: ``auto``
+    on a CPU where oneDNN runs them, ``onednn`` there or a ValueError saying why not, ``blas``
+    never (torch's BLAS, as before 0.8.4). Equal to float rounding."""
     if choice not in CPU_MATMULS:
         raise ValueError(f"backbone.cpu_matmul={choice!r}: must be one of {CPU_MATMULS}")
     on_cpu = torch.device(device).type == "cpu"
@@ -239,18 +240,45 @@ def use_onednn(choice: str, device: str | torch.device) -> bool:
     return choice != "blas" and on_cpu and onednn_linear_available()
 
 
-def dense(h: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, onednn: bool) -> torch.Tensor:
-    """``F.linear(h, weight, bias)``; through oneDNN when ``onednn`` and ``h`` is float32 on the
-    inference path (:func:`cpu_inference`: the operator has no backward, so training and
-    gradients through the network keep ``F.linear``)."""
-    if onednn and h.dtype == torch.float32 and cpu_inference(h):
+def frozen_on_cpu(h: torch.Tensor, *params: torch.Tensor | None) -> bool:
+    """Whether ``h`` meets frozen ``params`` on the CPU in float32 without autocast: inference,
+    or gradients to the input alone (guidance through the network; in training the weights
+    require gradients)."""
+    trained = torch.is_grad_enabled() and any(p is not None and p.requires_grad for p in params)
+    return h.is_cpu and h.dtype == torch.float32 and not torch.is_autocast_enabled("cpu") and not trained
+
+
+class _FrozenOneDNNLinear(torch.autograd.Function):
+    """oneDNN's linear layer with the backward of its input (its weights are frozen): the
+    input's gradient is the output's gradient through the transposed weight, also a linear
+    layer. oneDNN's operator has no backward of its own."""
+
+    @staticmethod
+    def forward(ctx, h: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+        ctx.save_for_backward(weight)
         return torch.ops.mkldnn._linear_pointwise(h, weight, bias, "none", [], "")
-    return F.linear(h, weight, bias)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None, None]:
+        (weight,) = ctx.saved_tensors
+        return torch.ops.mkldnn._linear_pointwise(grad.contiguous(), weight.t().contiguous(), None, "none", [], ""), None, None
+
+
+def dense(h: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, onednn: bool) -> torch.Tensor:
+    """``F.linear(h, weight, bias)``; through oneDNN when ``onednn`` and the weights are frozen
+    on the CPU (:func:`frozen_on_cpu`), with the input's gradient when autograd records (also
+    through oneDNN). Training keeps ``F.linear``."""
+    if not (onednn and frozen_on_cpu(h, weight, bias)):
+        return F.linear(h, weight, bias)
+    if torch.is_grad_enabled():
+        return _FrozenOneDNNLinear.apply(h, weight, bias)
+    return torch.ops.mkldnn._linear_pointwise(h, weight, bias, "none", [], "")
 
 
 class Linear(nn.Linear):
-    """``nn.Linear`` (the same parameters and state-dict keys) whose CPU inference can multiply
-    through oneDNN (:func:`dense`); ``onednn`` is set by :meth:`FlowDiT.use_onednn`."""
+    """``nn.Linear`` (the same parameters and state-dict keys) that multiplies through oneDNN
+    on the CPU while its weights are frozen (:func:`dense`); ``onednn`` is set by
+    :meth:`FlowDiT.use_onednn`."""
 
     onednn = False
 
@@ -284,9 +312,11 @@ def token_self_attention(attn: nn.MultiheadAttention, h: torch.Tensor, onednn: b
     (a CFG step of 30 objects) 5.4-6.0 ms a block against 9.8-10.3 ms for
     ``nn.MultiheadAttention``'s own inference path, whose bias-and-rescale reshuffle of the
     projections alone cost 2.7 ms (docs/benchmarks.md); equal to it to float rounding.
-    Otherwise the module as it is.
+    The same path, differentiable, where autograd records gradients to ``h`` through frozen
+    weights on the CPU (guidance through the network, :func:`frozen_on_cpu`). Otherwise the
+    module as it is.
     """
-    if not cpu_inference(h):
+    if not (cpu_inference(h) or frozen_on_cpu(h, attn.in_proj_weight, attn.out_proj.weight)):
         return attn(h, h, h, need_weights=False)[0]
     B, N, W = h.shape
     heads = attn.num_heads
