@@ -55,13 +55,24 @@ def _compiler() -> str:
     return compiler
 
 
+AVX512_FLAGS = ("-mavx512f", "-mavx512dq", "-mavx512vl", "-mfma", "-mprefer-vector-width=512")
+"""The kernel's AVX-512 build (where PyTorch dispatches to AVX-512): 16 lanes a row step and
+glibc's 16-lane exp and log1p; the energy alone 1.14x faster than the AVX2 build at batch 30
+on a 2-core AMD EPYC, the same gradient to the bit (docs/benchmarks.md, 0.8.4)."""
+
+
 def _flag_sets() -> list[tuple[list[str], list[str]]]:
-    """(compile flags, libraries) to try in turn: with this CPU's vector instructions (what
-    PyTorch itself dispatches to) and glibc's vector math, then plain."""
+    """(compile flags, libraries) to try in turn: with this CPU's widest vector instructions
+    (what PyTorch itself dispatches to: AVX-512, else AVX2) and glibc's vector math, then
+    narrower, then plain."""
     plain = (list(BASE_FLAGS), ["-lm"])
-    if torch.backends.cpu.get_cpu_capability() not in ("AVX2", "AVX512") or platform.system() != "Linux":
+    capability = torch.backends.cpu.get_cpu_capability()
+    if capability not in ("AVX2", "AVX512") or platform.system() != "Linux":
         return [plain]
-    return [([*BASE_FLAGS, "-mavx2", "-mfma", "-DOBSGUIDE_LIBMVEC"], ["-lmvec", "-lm"]), plain]
+    vector = {"AVX512": [*BASE_FLAGS, *AVX512_FLAGS, "-DOBSGUIDE_LIBMVEC"],
+              "AVX2": [*BASE_FLAGS, "-mavx2", "-mfma", "-DOBSGUIDE_LIBMVEC"]}
+    widths = ["AVX512", "AVX2"] if capability == "AVX512" else ["AVX2"]
+    return [*((vector[w], ["-lmvec", "-lm"]) for w in widths), plain]
 
 
 def _build(compiler: str, flags: list[str], libraries: list[str], target: Path) -> None:

@@ -161,3 +161,20 @@ def test_off_the_cpu_nothing_is_built(monkeypatch, tmp_path) -> None:
     finally:
         monkeypatch.undo()
         lattice_kernel._loaded.cache_clear()
+
+
+@pytest.mark.parametrize("capability,first", [("AVX512", "-mavx512f"), ("AVX2", "-mavx2"), ("DEFAULT", None)])
+def test_the_build_tries_the_widest_vector_instructions_first(monkeypatch, capability: str, first: str | None) -> None:
+    """Where PyTorch dispatches to AVX-512 the kernel is built for it first, then for AVX2, then
+    plain; on AVX2 for AVX2, then plain; elsewhere plain only (each build falls back to the next
+    when the compiler or the libraries refuse it)."""
+    monkeypatch.setattr(lattice_kernel.platform, "system", lambda: "Linux")
+    monkeypatch.setattr(lattice_kernel.torch.backends.cpu, "get_cpu_capability", lambda: capability)
+    sets = lattice_kernel._flag_sets()
+    assert sets[-1] == (list(lattice_kernel.BASE_FLAGS), ["-lm"])
+    vector = [flags for flags, _ in sets[:-1]]
+    assert len(vector) == {"AVX512": 2, "AVX2": 1, "DEFAULT": 0}[capability]
+    if first is not None:
+        assert first in vector[0] and all("-DOBSGUIDE_LIBMVEC" in flags for flags in vector)
+    if capability == "AVX512":
+        assert "-mavx2" in vector[1] and "-mavx512f" not in vector[1]
