@@ -8,8 +8,9 @@ objects as the guided step computes it, and in one pass over the batch) and ener
 chunked energy through the PyTorch path), energy_share (the chunked energy over the guided step at
 the largest batch), energy_share_one_pass and energy_share_torch, energy_chunk, energy_kernel
 (``compiled`` or ``torch``: what ``backbone.energy_kernel`` ran),
-batching_gain and batching_bound, matmul_gflop_per_s.{blas, onednn} (a 2048^2 fp32 matmul through
-torch's BLAS and through oneDNN; the faster is the bound's rate), rays.{build_s, per_s}, score.per_object_s with a breakdown,
+batching_gain and batching_bound, matmul_gflop_per_s.{blas, onednn} (a 2048^2 fp32 matmul
+through torch's BLAS and through oneDNN; the faster is the bound's rate), rays.{build_s, per_s},
+score.per_object_s with a breakdown,
 score.{kept_reference_per_object_s, kept_reference_perceptual_s} (the same with the GT's perceptual
 features kept, as a sweep's later rows score), score.{perceptual_gflop, perceptual_floor_s} (the
 perceptual networks' GFLOP per object and the seconds they need at least at the matmul rate),
@@ -202,8 +203,8 @@ def matmul_rates(size: int = 2048, repeats: int = 5) -> dict[str, float | None]:
     rates: dict[str, float | None] = {"blas": flop / _median_time(lambda: a @ b, repeats), "onednn": None}
     if onednn_linear_available():
         weight = b.t().contiguous()
-        rates["onednn"] = flop / _median_time(lambda: torch.ops.mkldnn._linear_pointwise(a, weight, None, "none", [], ""),
-                                              repeats)
+        product = torch.ops.mkldnn._linear_pointwise
+        rates["onednn"] = flop / _median_time(lambda: product(a, weight, None, "none", [], ""), repeats)
     return rates
 
 
@@ -224,7 +225,8 @@ def _op_category(name: str) -> str:
     """Which kind of work an aten operator is, for the profile of a guided step."""
     if "scaled_dot_product" in name or "attention" in name:
         return "attention"
-    if name in ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "mkldnn::_linear_pointwise") or "convolution" in name:
+    products = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "mkldnn::_linear_pointwise")
+    if name in products or "convolution" in name:
         return "matmul_conv"
     if name in ("aten::copy_", "aten::fill_", "aten::zero_", "aten::clone", "aten::cat", "aten::contiguous"):
         return "copies"

@@ -186,7 +186,8 @@ def test_bench_writes_every_measured_key(tmp_path):
     assert "with the GT's perceptual features kept" in (tmp_path / "bench" / "bench.md").read_text()
     assert 0 < bench["batching_bound"]["best_possible_gain"] and bench["batching_bound"]["matmul_peak_gflop_per_s"] > 0
     rates = bench["matmul_gflop_per_s"]
-    assert rates["blas"] > 0 and bench["batching_bound"]["matmul_peak_gflop_per_s"] == max(r for r in rates.values() if r)
+    assert rates["blas"] > 0
+    assert bench["batching_bound"]["matmul_peak_gflop_per_s"] == max(r for r in rates.values() if r)
     assert "2048^2 fp32 matmul: torch's BLAS" in (tmp_path / "bench" / "bench.md").read_text()
     assert set(bench["methods"]) == {"prior", "spacecontrol", "mv", "tto", "ours", "ours_mv"}
     assert bench["peak_rss_mb"] > 0 and "guided GFLOP/s" in (tmp_path / "bench" / "bench.md").read_text()

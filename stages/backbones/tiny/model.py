@@ -235,8 +235,8 @@ def use_onednn(choice: str, device: str | torch.device) -> bool:
         raise ValueError(f"backbone.cpu_matmul={choice!r}: must be one of {CPU_MATMULS}")
     on_cpu = torch.device(device).type == "cpu"
     if choice == "onednn" and not (on_cpu and onednn_linear_available()):
-        where = "this torch build cannot run oneDNN's linear layers" if on_cpu else f"backbone.device={device} is not the CPU"
-        raise ValueError(f"backbone.cpu_matmul=onednn: {where} (use auto or blas)")
+        why = f"backbone.device={device} is not the CPU" if not on_cpu else "this torch has no oneDNN linear layer"
+        raise ValueError(f"backbone.cpu_matmul=onednn: {why} (use auto or blas)")
     return choice != "blas" and on_cpu and onednn_linear_available()
 
 
@@ -261,7 +261,8 @@ class _FrozenOneDNNLinear(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None, None]:
         (weight,) = ctx.saved_tensors
-        return torch.ops.mkldnn._linear_pointwise(grad.contiguous(), weight.t().contiguous(), None, "none", [], ""), None, None
+        transposed = weight.t().contiguous()
+        return torch.ops.mkldnn._linear_pointwise(grad.contiguous(), transposed, None, "none", [], ""), None, None
 
 
 def dense(h: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, onednn: bool) -> torch.Tensor:
