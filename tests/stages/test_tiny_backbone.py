@@ -244,9 +244,17 @@ def test_trainable_weights_keep_torchs_linear_layer():
     torch.testing.assert_close(grad, layer.weight.sum(dim=0).expand(5, 8))
 
 
-def test_cpu_matmul_choices_are_checked_before_any_work():
+def test_cpu_matmul_choices_are_checked_before_any_work(monkeypatch):
     """``blas`` never uses oneDNN, ``auto`` only on a CPU where it runs, and ``onednn`` off the
-    CPU or an unknown choice is refused, naming the key, when the backbone's spec is built."""
+    CPU, on a torch without oneDNN or an unknown choice is refused, naming the key, when the
+    backbone's spec is built."""
+    from stages.backbones.tiny import model
+
+    with monkeypatch.context() as patched:
+        patched.setattr(model, "onednn_linear_available", lambda: False)
+        assert use_onednn("auto", "cpu") is False
+        with pytest.raises(ValueError, match="cpu_matmul=onednn: this torch has no oneDNN"):
+            use_onednn("onednn", "cpu")
     assert use_onednn("blas", "cpu") is False
     assert use_onednn("auto", "cpu") is onednn_linear_available()
     assert use_onednn("auto", "cuda") is False
