@@ -53,7 +53,7 @@ from pipeline.experiment import Experiment
 from pipeline.graph import NOVEL, RENDER, method_config, observation_graph
 from stages.align_score import perceptual_metric
 from stages.backbones.base import Backbone, bf16_supported
-from stages.backbones.tiny.model import onednn_linear_available
+from stages.backbones.tiny.model import dense, onednn_linear_available
 from stages.datasets.meshing import load_mesh
 from stages.decode import logits_to_mesh
 from stages.inputs import object_inputs
@@ -203,8 +203,8 @@ def matmul_rates(size: int = 2048, repeats: int = 5) -> dict[str, float | None]:
     rates: dict[str, float | None] = {"blas": flop / _median_time(lambda: a @ b, repeats), "onednn": None}
     if onednn_linear_available():
         weight = b.t().contiguous()
-        product = torch.ops.mkldnn._linear_pointwise
-        rates["onednn"] = flop / _median_time(lambda: product(a, weight, None, "none", [], ""), repeats)
+        with torch.no_grad():
+            rates["onednn"] = flop / _median_time(lambda: dense(a, weight, None, onednn=True), repeats)
     return rates
 
 

@@ -209,6 +209,11 @@ CPU_MATMULS = ("auto", "onednn", "blas")
 """``backbone.cpu_matmul``: how the velocity network's linear layers multiply on the CPU."""
 
 
+def _onednn_linear(h: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """``h weight^T + bias`` through oneDNN's ``mkldnn::_linear_pointwise`` (no backward)."""
+    return torch.ops.mkldnn._linear_pointwise(h, weight, bias, "none", [], "")
+
+
 @functools.lru_cache(maxsize=1)
 def onednn_linear_available() -> bool:
     """Whether this torch build runs a float32 linear layer through oneDNN on the CPU (its
@@ -220,7 +225,7 @@ def onednn_linear_available() -> bool:
         return False
     x, w, b = torch.linspace(-1, 1, 24).view(3, 8), torch.linspace(-2, 2, 32).view(4, 8), torch.linspace(0, 1, 4)
     try:
-        got = torch.ops.mkldnn._linear_pointwise(x, w, b, "none", [], "")
+        got = _onednn_linear(x, w, b)
     except (AttributeError, RuntimeError):
         return False
     return bool(torch.allclose(got, F.linear(x, w, b), rtol=1e-5, atol=1e-5))
@@ -256,13 +261,12 @@ class _FrozenOneDNNLinear(torch.autograd.Function):
     @staticmethod
     def forward(ctx, h: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
         ctx.save_for_backward(weight)
-        return torch.ops.mkldnn._linear_pointwise(h, weight, bias, "none", [], "")
+        return _onednn_linear(h, weight, bias)
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None, None]:
         (weight,) = ctx.saved_tensors
-        transposed = weight.t().contiguous()
-        return torch.ops.mkldnn._linear_pointwise(grad.contiguous(), transposed, None, "none", [], ""), None, None
+        return _onednn_linear(grad.contiguous(), weight.t().contiguous(), None), None, None
 
 
 def dense(h: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, onednn: bool) -> torch.Tensor:
@@ -273,7 +277,7 @@ def dense(h: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, oned
         return F.linear(h, weight, bias)
     if torch.is_grad_enabled():
         return _FrozenOneDNNLinear.apply(h, weight, bias)
-    return torch.ops.mkldnn._linear_pointwise(h, weight, bias, "none", [], "")
+    return _onednn_linear(h, weight, bias)
 
 
 class Linear(nn.Linear):
@@ -418,8 +422,8 @@ class FlowDiT(nn.Module):
         self.register_buffer("points", self._sample_points(), persistent=False)
 
     def use_onednn(self, onednn: bool) -> None:
-        """Run every linear layer's CPU inference through oneDNN, or through torch's BLAS
-        (:func:`use_onednn` decides which; equal to float rounding)."""
+        """Multiply every linear layer with frozen weights on the CPU through oneDNN, or through
+        torch's BLAS (:func:`use_onednn` decides which; equal to float rounding)."""
         for module in self.modules():
             if isinstance(module, (Linear, DiTBlock)):
                 module.onednn = onednn
