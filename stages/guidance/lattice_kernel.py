@@ -3,9 +3,10 @@
 The PyTorch path of a guided step's energy upsamples the decoder's (B, R, R, R) logits onto the
 lattice, then runs softplus, sigmoid, products and sums over it, forward and backward: about ten
 passes over a lattice 8 times the grid, and half of the energy's time in softplus and sigmoid
-alone (docs/benchmarks.md). The kernel computes each lattice row from the logits, its softplus
-and sigmoid from one exponential, the free term's sum and the gradient's adjoint in the same
-pass, without storing the lattice. It gives the energy and its gradient of
+alone (docs/benchmarks.md). The kernel computes each lattice row from the logits (interpolated
+once along the last axis), its softplus and sigmoid from one exponential, the free term's sum
+and the gradient's adjoint in the same pass, without storing the lattice; the hits' terms in
+blocks whose transcendentals run as one vector loop. It gives the energy and its gradient of
 :func:`stages.guidance.ray_likelihood.ray_nll_terms` over
 :func:`stages.guidance.upsample.upsample_trilinear` to float rounding
 (``tests/guidance/test_lattice_kernel.py``).
@@ -163,12 +164,13 @@ def lattice_sums(logits: torch.Tensor, factor: int, obs: BatchedRayObservations,
     grad = torch.empty_like(x)
     planes = torch.empty(batch * n * r * r, dtype=torch.float32)
     partial = torch.empty(batch * n, dtype=torch.float64)
+    along_last_axis = torch.empty(batch * r * r * n, dtype=torch.float32)
     status = load_library().lattice_energy(
         _pointer(x), batch, r, factor, _pointer(free), _pointer(hit_voxel), _pointer(hit_count), hit_voxel.shape[1],
         _pointer(w_occ), _pointer(w_free), _pointer(occ), _pointer(free_sum), _pointer(grad), _pointer(planes),
-        _pointer(partial), torch.get_num_threads())
+        _pointer(partial), _pointer(along_last_axis), torch.get_num_threads())
     if status != 0:
-        raise MemoryError("lattice_energy could not allocate its axis tables")
+        raise MemoryError("lattice_energy could not allocate its axis tables or its threads' scratch")
     return occ, free_sum, grad
 
 

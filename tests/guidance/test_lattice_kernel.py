@@ -59,6 +59,22 @@ def test_energy_and_gradient_equal_the_pytorch_path(factor: int, resolution: int
         torch.testing.assert_close(got.detach(), want, rtol=2e-5, atol=2e-5 * float(want.abs().max()))
 
 
+def test_hit_lists_longer_than_a_block_equal_the_pytorch_path() -> None:
+    """The kernel gathers hits in blocks: several full blocks, a partial one, count-0 entries
+    inside the list and a padded end give the PyTorch path's occupancy term and gradient."""
+    g = torch.Generator().manual_seed(7)
+    logits = torch.randn(2, 6, 6, 6, generator=g) * 4
+    obs = _dense(2, 6, 2, 150, 7)
+    obs.hit_count[0, 100:] = 0.0
+    w_occ, w_free = torch.rand(2, generator=g) + 0.5, torch.zeros(2)
+    lg = logits.clone().requires_grad_(True)
+    total, occ, _ = lattice_energy(lg, 2, obs, w_occ, w_free)
+    grad, = torch.autograd.grad(total.sum(), lg)
+    ref_total, ref_occ, _, ref_grad = _torch_path(logits, 2, obs, w_occ, w_free)
+    for got, want in ((total, ref_total), (occ, ref_occ), (grad, ref_grad)):
+        torch.testing.assert_close(got.detach(), want, rtol=2e-5, atol=2e-5 * float(want.abs().max()))
+
+
 def test_results_do_not_depend_on_the_number_of_threads() -> None:
     logits = torch.randn(4, 8, 8, 8, generator=torch.Generator().manual_seed(3)) * 3
     obs = _dense(4, 8, 2, 40, 3)

@@ -2,18 +2,21 @@
  *
  * Reads the decoder's (B, R, R, R) logits, interpolates them trilinearly onto the lattice
  * `factor` times finer (cell centres, align_corners=False: what stages/guidance/upsample.py
- * computes) one lattice row at a time, and without storing the lattice:
+ * computes) one lattice row at a time, and without storing the lattice (only the logits
+ * interpolated along the last axis, `xk`, R * R rows of the lattice's length per object):
  *   free[b]  = sum_c free_count[b, c] * softplus(L[b, c])                 (dense counts)
  *   occ[b]   = sum_k hit_count[b, k] * softplus(-L[b, hit_voxel[b, k]])   (hit lists)
  *   grad[b]  = d(w_occ[b] * occ[b] + w_free[b] * free[b]) / d logits[b]    (B, R, R, R)
  * The gradient is the adjoint of the interpolation applied to w_free * free_count * sigmoid(L)
  * (+ w_occ * hit_count * (sigmoid(L) - 1) at the hits), accumulated row by row into one
- * (R, R) plane per lattice plane (`planes`), which a second pass sums into the coarse planes.
+ * (R, R) plane per lattice plane (`planes`), which a second pass sums into the coarse planes;
+ * the hits are gathered in blocks so that their softplus and sigmoid run as one vector loop.
  * Every sum runs in a fixed order, so the results do not depend on the number of threads.
  * Built by stages/guidance/lattice_kernel.py; tests/guidance/test_lattice_kernel.py checks it
  * against the PyTorch path.
  */
 #include <math.h>
+#include <omp.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
@@ -52,15 +55,6 @@ static void free_table(AxisTable *t) {
     free(t->w);
 }
 
-static inline float softplus(float x) {
-    return (x > 0.0f ? x : 0.0f) + log1pf(expf(-fabsf(x)));
-}
-
-static inline float sigmoid(float x) {
-    float e = expf(-fabsf(x));
-    return x >= 0.0f ? 1.0f / (1.0f + e) : e / (1.0f + e);
-}
-
 /* Linear interpolation of a coarse row (R) onto the lattice row (factor * R), phase by phase:
  * lattice cell factor * k + a reads coarse cell k and its neighbour k - 1 (phases before the
  * cell's centre) or k + 1 (after it), the neighbour clamped at the ends. */
@@ -94,38 +88,33 @@ static void adjoint_row(const float *g, int r, int factor, const AxisTable *t, f
     }
 }
 
-/* One lattice plane I of object b: its free-term sum, and the adjoint of its rows along the
- * last two axes added into plane (R, R), zeroed here. row and crow are scratch of R floats, lrow
- * and g of n. */
-static double lattice_plane(const float *x, const float *free_count, float w_free, int r, int n, int I,
-                            const AxisTable *t, float *plane, float *row, float *lrow, float *g, float *crow) {
+/* One lattice plane I of object b from its logits interpolated along the last axis (xk, R * R
+ * rows of n): its free-term sum, and the adjoint of its rows along the last two axes into plane
+ * (R, R). tmp is scratch of R * n floats, g of n. */
+static double lattice_plane(const float *xk, const float *free_count, float w_free, int r, int n, int I,
+                            const AxisTable *t, float *plane, float *tmp, float *g) {
     double total = 0.0;
-    memset(plane, 0, sizeof(float) * r * r);
+    memset(tmp, 0, sizeof(float) * r * n);
+    float wi = t->w[I];
     for (int J = 0; J < n; ++J) {
-        const float *a00 = x + ((long)t->lo[I] * r + t->lo[J]) * r, *a01 = x + ((long)t->lo[I] * r + t->hi[J]) * r;
-        const float *a10 = x + ((long)t->hi[I] * r + t->lo[J]) * r, *a11 = x + ((long)t->hi[I] * r + t->hi[J]) * r;
-        float wi = t->w[I], wj = t->w[J];
-        for (int k = 0; k < r; ++k) {
-            float near = a00[k] + wj * (a01[k] - a00[k]), far = a10[k] + wj * (a11[k] - a10[k]);
-            row[k] = near + wi * (far - near);
-        }
-        interpolate_row(row, r, n / r, t, lrow);
+        const float *a00 = xk + ((long)t->lo[I] * r + t->lo[J]) * n, *a01 = xk + ((long)t->lo[I] * r + t->hi[J]) * n;
+        const float *a10 = xk + ((long)t->hi[I] * r + t->lo[J]) * n, *a11 = xk + ((long)t->hi[I] * r + t->hi[J]) * n;
+        float wj = t->w[J];
         const float *fc = free_count + ((long)I * n + J) * n;
         float part = 0.0f;
         #pragma omp simd reduction(+:part)
         for (int K = 0; K < n; ++K) {
-            float l = lrow[K], e = expf(-fabsf(l)), inv = 1.0f / (1.0f + e);
+            float near = a00[K] + wj * (a01[K] - a00[K]), far = a10[K] + wj * (a11[K] - a10[K]);
+            float l = near + wi * (far - near), e = expf(-fabsf(l)), inv = 1.0f / (1.0f + e);
             part += fc[K] * ((l > 0.0f ? l : 0.0f) + log1pf(e));
             g[K] = w_free * fc[K] * (l >= 0.0f ? inv : e * inv);
         }
         total += part;
-        adjoint_row(g, r, n / r, t, crow);
-        float *p0 = plane + (long)t->lo[J] * r, *p1 = plane + (long)t->hi[J] * r;
-        for (int k = 0; k < r; ++k) {
-            p0[k] += (1.0f - wj) * crow[k];
-            p1[k] += wj * crow[k];
-        }
+        float *t0 = tmp + (long)t->lo[J] * n, *t1 = tmp + (long)t->hi[J] * n;
+        for (int K = 0; K < n; ++K) t0[K] += (1.0f - wj) * g[K];
+        for (int K = 0; K < n; ++K) t1[K] += wj * g[K];
     }
+    for (int c = 0; c < r; ++c) adjoint_row(tmp + (long)c * n, r, n / r, t, plane + (long)c * r);
     return total;
 }
 
@@ -141,57 +130,81 @@ static void coarse_plane(const float *planes, int r, int n, int i, const AxisTab
     }
 }
 
-/* The occupancy term of one object's hit list, its gradient added into grad (R^3). */
+#define HIT_BLOCK 64
+
+/* The occupancy term of one object's hit list (its count-0 padding at the end skipped), its
+ * gradient added into grad (R^3): blocks of hits, each gathered (the 8 corners, their weights,
+ * the interpolated logit), then its softplus and sigmoid in one vector loop, then scattered. */
 static double hit_terms(const float *x, const int64_t *hit_voxel, const float *hit_count, int k, float w_occ,
                         int r, int n, const AxisTable *t, float *grad) {
     double total = 0.0;
-    for (int h = 0; h < k; ++h) {
-        float count = hit_count[h];
-        if (count == 0.0f) continue;
-        int64_t c = hit_voxel[h];
-        int idx[3] = {(int)(c / ((int64_t)n * n)), (int)((c / n) % n), (int)(c % n)};
-        long corner[8];
-        float weight[8], l = 0.0f;
-        for (int m = 0; m < 8; ++m) {
-            long flat = 0;
-            float wm = 1.0f;
-            for (int axis = 0; axis < 3; ++axis) {
-                int f = idx[axis], high = (m >> (2 - axis)) & 1;
-                flat = flat * r + (high ? t->hi[f] : t->lo[f]);
-                wm *= high ? t->w[f] : 1.0f - t->w[f];
-            }
-            corner[m] = flat;
-            weight[m] = wm;
-            l += wm * x[flat];
+    int64_t nn = (int64_t)n * n;
+    long rr = (long)r * r;
+    long corner[HIT_BLOCK][8];
+    float weight[HIT_BLOCK][8], l[HIT_BLOCK], cnt[HIT_BLOCK], sp[HIT_BLOCK], gs[HIT_BLOCK];
+    while (k > 0 && hit_count[k - 1] == 0.0f) --k;
+    for (int start = 0; start < k; start += HIT_BLOCK) {
+        int m = k - start < HIT_BLOCK ? k - start : HIT_BLOCK;
+        for (int q = 0; q < m; ++q) {
+            int64_t c = hit_voxel[start + q], rest = c % nn;
+            int i = (int)(c / nn), j = (int)(rest / n), kk = (int)(rest % n);
+            long ilo = t->lo[i] * rr, ihi = t->hi[i] * rr, jlo = t->lo[j] * r, jhi = t->hi[j] * r;
+            long klo = t->lo[kk], khi = t->hi[kk];
+            float wi = t->w[i], wj = t->w[j], wk = t->w[kk], a0 = 1.0f - wi, b0 = 1.0f - wj, c0 = 1.0f - wk;
+            long *cq = corner[q];
+            float *wq = weight[q];
+            cq[0] = ilo + jlo + klo; cq[1] = ilo + jlo + khi; cq[2] = ilo + jhi + klo; cq[3] = ilo + jhi + khi;
+            cq[4] = ihi + jlo + klo; cq[5] = ihi + jlo + khi; cq[6] = ihi + jhi + klo; cq[7] = ihi + jhi + khi;
+            wq[0] = a0 * b0 * c0; wq[1] = a0 * b0 * wk; wq[2] = a0 * wj * c0; wq[3] = a0 * wj * wk;
+            wq[4] = wi * b0 * c0; wq[5] = wi * b0 * wk; wq[6] = wi * wj * c0; wq[7] = wi * wj * wk;
+            float v = 0.0f;
+            for (int p = 0; p < 8; ++p) v += wq[p] * x[cq[p]];
+            l[q] = v;
+            cnt[q] = hit_count[start + q];
         }
-        total += count * softplus(-l);
-        float g = w_occ * count * (sigmoid(l) - 1.0f);
-        for (int m = 0; m < 8; ++m) grad[corner[m]] += weight[m] * g;
+        #pragma omp simd
+        for (int q = 0; q < m; ++q) {
+            float v = l[q], e = expf(-fabsf(v)), inv = 1.0f / (1.0f + e);
+            sp[q] = (v < 0.0f ? -v : 0.0f) + log1pf(e);
+            gs[q] = w_occ * cnt[q] * ((v >= 0.0f ? inv : e * inv) - 1.0f);
+        }
+        for (int q = 0; q < m; ++q) {
+            total += cnt[q] * sp[q];
+            for (int p = 0; p < 8; ++p) grad[corner[q][p]] += weight[q][p] * gs[q];
+        }
     }
     return total;
 }
 
 /* Entry point (see the file's comment). planes: B * n * R * R floats of scratch; partial: B * n
- * doubles of scratch. Returns 0, or -1 when the axis tables cannot be allocated. */
+ * doubles; xk: B * R * R * n floats. Returns 0, or -1 when the axis tables or the threads'
+ * scratch cannot be allocated. */
 int lattice_energy(const float *logits, int batch, int r, int factor, const float *free_count,
                    const int64_t *hit_voxel, const float *hit_count, int k, const float *w_occ,
                    const float *w_free, double *occ_out, double *free_out, float *grad, float *planes,
-                   double *partial, int threads) {
+                   double *partial, float *xk, int threads) {
     int n = r * factor;
     long cube = (long)r * r * r, lattice = (long)n * n * n, plane = (long)r * r;
+    long scratch = (long)r * n + n;
     AxisTable t;
-    if (axis_table(r, factor, &t) != 0) {
+    float *thread_scratch = malloc(sizeof(float) * scratch * threads);
+    if (axis_table(r, factor, &t) != 0 || !thread_scratch) {
         free_table(&t);
+        free(thread_scratch);
         return -1;
     }
     #pragma omp parallel num_threads(threads)
     {
-        float *row = malloc(sizeof(float) * r), *lrow = malloc(sizeof(float) * n), *g = malloc(sizeof(float) * n), *crow = malloc(sizeof(float) * r);
+        float *tmp = thread_scratch + scratch * omp_get_thread_num(), *g = tmp + (long)r * n;
+        #pragma omp for collapse(2) schedule(static)
+        for (int b = 0; b < batch; ++b)
+            for (int c = 0; c < r * r; ++c)
+                interpolate_row(logits + b * cube + (long)c * r, r, factor, &t, xk + ((long)b * r * r + c) * n);
         #pragma omp for collapse(2) schedule(static)
         for (int b = 0; b < batch; ++b)
             for (int I = 0; I < n; ++I)
-                partial[(long)b * n + I] = lattice_plane(logits + b * cube, free_count + b * lattice, w_free[b], r, n,
-                                                         I, &t, planes + ((long)b * n + I) * plane, row, lrow, g, crow);
+                partial[(long)b * n + I] = lattice_plane(xk + (long)b * r * r * n, free_count + b * lattice, w_free[b], r,
+                                                         n, I, &t, planes + ((long)b * n + I) * plane, tmp, g);
         #pragma omp for collapse(2) schedule(static)
         for (int b = 0; b < batch; ++b)
             for (int i = 0; i < r; ++i)
@@ -204,11 +217,8 @@ int lattice_energy(const float *logits, int batch, int r, int factor, const floa
             occ_out[b] = hit_terms(logits + b * cube, hit_voxel + (long)b * k, hit_count + (long)b * k, k, w_occ[b],
                                    r, n, &t, grad + b * cube);
         }
-        free(row);
-        free(lrow);
-        free(g);
-        free(crow);
     }
+    free(thread_scratch);
     free_table(&t);
     return 0;
 }
