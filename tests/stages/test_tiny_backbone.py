@@ -8,7 +8,8 @@ import torch
 
 from stages.backbones.base import ViewBatch, cfg_combine, grid_to_tokens, time_grid, tokens_to_grid
 from stages.backbones.tiny.backbone import DEFAULT_WEIGHTS, TinyBackbone, TinySpec
-from stages.backbones.tiny.model import VAE, FlowDiT, Linear, TinyConfig, onednn_linear_available, use_onednn
+from stages.backbones.tiny.model import (VAE, Conv3d, FlowDiT, Linear, TinyConfig, onednn_linear_available,
+                                        use_onednn)
 from stages.rendering.cameras import orbit_camera
 
 
@@ -184,13 +185,19 @@ def _perturbed(cpu_matmul: str) -> TinyBackbone:
     return backbone
 
 
-def _onednn_calls(fn) -> tuple[object, int]:
-    """``fn()`` and how many times it called oneDNN's linear operator, forward and backward."""
+def _onednn_calls(fn, operator: str = "mkldnn::_linear_pointwise") -> tuple[object, int]:
+    """``fn()`` and how many times it called ``operator`` (by default oneDNN's linear layer),
+    forward and backward."""
     from torch.profiler import profile
 
     with profile() as prof:
         out = fn()
-    return out, sum(e.count for e in prof.key_averages() if e.key == "mkldnn::_linear_pointwise")
+    return out, sum(e.count for e in prof.key_averages() if e.key == operator)
+
+
+def _onednn_convolutions(fn) -> tuple[object, int]:
+    """``fn()`` and how many times it called oneDNN's convolution, forward and backward."""
+    return _onednn_calls(fn, "aten::mkldnn_convolution")
 
 
 @pytest.mark.skipif(not onednn_linear_available(), reason="this torch build runs no oneDNN linear layers")
@@ -242,6 +249,47 @@ def test_trainable_weights_keep_torchs_linear_layer():
     (grad,) = torch.autograd.grad(frozen.sum(), h)
     assert frozen_calls == 1 and frozen.grad_fn is not None
     torch.testing.assert_close(grad, layer.weight.sum(dim=0).expand(5, 8))
+
+
+@pytest.mark.skipif(not onednn_linear_available(), reason="this torch build has no oneDNN")
+def test_the_decoder_convolves_through_onednn_at_batch_one():
+    """At batch 1 torch runs the decoder's small 3D convolutions on its own slower path;
+    ``backbone.cpu_matmul=auto`` sends every one through oneDNN, forward and, for guidance,
+    backward to the latent, with the same logits and gradient to float rounding."""
+    fast, plain = _perturbed("auto"), _perturbed("blas")
+    convs = [m for m in fast.vae.decoder.modules() if isinstance(m, Conv3d)]
+    assert convs and all(m.onednn for m in convs)
+    assert not any(m.onednn for m in plain.vae.modules() if isinstance(m, Conv3d))
+    x = torch.randn(1, 512, 8, generator=torch.Generator().manual_seed(1))
+
+    def decoded(backbone: TinyBackbone) -> tuple[torch.Tensor, torch.Tensor]:
+        xs = x.clone().requires_grad_(True)
+        logits = backbone.decode_logits(xs)
+        return logits.detach(), torch.autograd.grad(logits.square().sum(), xs)[0]
+
+    (logits_fast, grad_fast), calls = _onednn_convolutions(lambda: decoded(fast))
+    (logits_plain, grad_plain), plain_calls = _onednn_convolutions(lambda: decoded(plain))
+    assert calls >= len(convs) and plain_calls < calls
+    torch.testing.assert_close(logits_fast, logits_plain, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(grad_fast, grad_plain, rtol=1e-4, atol=1e-4 * float(grad_plain.abs().max()))
+    assert grad_fast.abs().max() > 0
+
+
+@pytest.mark.skipif(not onednn_linear_available(), reason="this torch build has no oneDNN")
+def test_trainable_convolutions_keep_torchs_choice():
+    """Training keeps ``nn.Conv3d``'s own forward (torch's slow path for this small input),
+    and its weights get their gradients; frozen, the same layer calls oneDNN once."""
+    torch.manual_seed(0)
+    layer = Conv3d(2, 3, 3, padding=1)
+    layer.onednn = True
+    h = torch.randn(1, 2, 4, 4, 4, requires_grad=True)
+    out, calls = _onednn_convolutions(lambda: layer(h))
+    out.sum().backward()
+    assert calls == 0 and layer.weight.grad is not None and h.grad is not None
+    layer.requires_grad_(False)
+    frozen, frozen_calls = _onednn_convolutions(lambda: layer(h))
+    assert frozen_calls == 1 and frozen.grad_fn is not None
+    torch.testing.assert_close(frozen, out.detach(), rtol=1e-5, atol=1e-6)
 
 
 def test_cpu_matmul_choices_are_checked_before_any_work(monkeypatch):

@@ -60,7 +60,9 @@ class TinyBackbone(Backbone):
         self.vae, self.flow = vae.eval().to(device), flow.eval().to(device)
         for module in (self.vae, self.flow):
             module.requires_grad_(False)
-        self.flow.use_onednn(use_onednn(cpu_matmul, device))
+        onednn = use_onednn(cpu_matmul, device)
+        self.flow.use_onednn(onednn)
+        self.vae.use_onednn(onednn)
         self.cfg: TinyConfig = flow.cfg
         self.latent_resolution, self.latent_channels, self.grid_resolution = self.cfg.latent, self.cfg.channels, self.cfg.grid
         self.device = torch.device(device)
@@ -71,7 +73,7 @@ class TinyBackbone(Backbone):
              cpu_matmul: str = "auto") -> "TinyBackbone":
         """Load shipped weights (safetensors: no pickle, nothing executed on load); a ``dtype``
         other than float32 runs the velocity network and the decoder under autocast (outputs
-        float32); ``cpu_matmul`` picks the velocity network's CPU products (:func:`use_onednn`)."""
+        float32); ``cpu_matmul`` picks the velocity network's and the VAE's CPU products (:func:`use_onednn`)."""
         from safetensors.torch import load_file
 
         path = Path(path)
@@ -185,9 +187,10 @@ class TinySpec(BackboneSpec):
     Fields: those of :class:`BackboneSpec`; ``weights`` None means the shipped file;
     ``dtype`` float32 (default) or bfloat16 (the velocity network and the decoder under autocast;
     refused on a device without native bfloat16; its samples differ, so the fingerprint holds it).
-    ``cpu_matmul`` auto (default), onednn or blas: the velocity network's linear layers on the
-    CPU through oneDNN or torch's BLAS (:func:`~stages.backbones.tiny.model.use_onednn`; equal
-    to float rounding, so no cache key holds it).
+    ``cpu_matmul`` auto (default), onednn or blas: the velocity network's linear layers and the
+    VAE's 3D convolutions on the CPU through oneDNN, or torch's BLAS and its own choice of
+    convolution (:func:`~stages.backbones.tiny.model.use_onednn`; equal to float rounding, so
+    no cache key holds it).
     """
 
     name: str = "tiny"

@@ -64,8 +64,8 @@ class ResBlock3d(nn.Module):
 
     def __init__(self, c: int):
         super().__init__()
-        self.body = nn.Sequential(_gn(c), nn.SiLU(), nn.Conv3d(c, c, 3, padding=1),
-                                  _gn(c), nn.SiLU(), nn.Conv3d(c, c, 3, padding=1))
+        self.body = nn.Sequential(_gn(c), nn.SiLU(), Conv3d(c, c, 3, padding=1),
+                                  _gn(c), nn.SiLU(), Conv3d(c, c, 3, padding=1))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return x + self.body(x)
@@ -76,12 +76,12 @@ def _decoder(cfg: TinyConfig) -> nn.Sequential:
     latent resolution, a stride-2 transposed convolution, then 1x1 layers (cost scales with
     decoder_width^2 in the trunk and decoder_tail at twice the latent resolution)."""
     w, tail = cfg.decoder_width, cfg.decoder_tail
-    layers: list[nn.Module] = [nn.Conv3d(cfg.channels, w, 3, padding=1)]
+    layers: list[nn.Module] = [Conv3d(cfg.channels, w, 3, padding=1)]
     layers += [ResBlock3d(w) for _ in range(cfg.decoder_blocks)]
     layers += [nn.ConvTranspose3d(w, tail, 2, stride=2), _gn(tail), nn.SiLU()]
     for _ in range(cfg.decoder_tail_layers):
-        layers += [nn.Conv3d(tail, tail, 1), _gn(tail), nn.SiLU()]
-    return nn.Sequential(*layers, nn.Conv3d(tail, 8, 1))
+        layers += [Conv3d(tail, tail, 1), _gn(tail), nn.SiLU()]
+    return nn.Sequential(*layers, Conv3d(tail, 8, 1))
 
 
 class VAE(nn.Module):
@@ -93,10 +93,10 @@ class VAE(nn.Module):
         self.cfg = cfg
         C = cfg.channels
         self.encoder = nn.Sequential(
-            nn.Conv3d(1, 16, 3, padding=1), nn.SiLU(),
-            nn.Conv3d(16, 32, 4, stride=2, padding=1), ResBlock3d(32),
-            nn.Conv3d(32, 64, 4, stride=2, padding=1), ResBlock3d(64),
-            _gn(64), nn.SiLU(), nn.Conv3d(64, 2 * C, 1))
+            Conv3d(1, 16, 3, padding=1), nn.SiLU(),
+            Conv3d(16, 32, 4, stride=2, padding=1), ResBlock3d(32),
+            Conv3d(32, 64, 4, stride=2, padding=1), ResBlock3d(64),
+            _gn(64), nn.SiLU(), Conv3d(64, 2 * C, 1))
         self.decoder = _decoder(cfg)
 
     def encode(self, occ: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -104,6 +104,13 @@ class VAE(nn.Module):
         h = self.encoder(occ.float().unsqueeze(1) * 2 - 1)
         mean, logvar = h.chunk(2, dim=1)
         return grid_to_tokens(mean), grid_to_tokens(logvar.clamp(-12, 6))
+
+    def use_onednn(self, onednn: bool) -> None:
+        """Convolve with frozen weights on the CPU through oneDNN at every batch size, or as
+        torch chooses (:class:`Conv3d`; equal to float rounding)."""
+        for module in self.modules():
+            if isinstance(module, Conv3d):
+                module.onednn = onednn
 
     def decode(self, tokens: torch.Tensor) -> torch.Tensor:
         """Occupancy logits (B, R, R, R); the last layer emits 2^3 sub-voxels per cell."""
@@ -206,7 +213,8 @@ def cpu_inference(h: torch.Tensor) -> bool:
 
 
 CPU_MATMULS = ("auto", "onednn", "blas")
-"""``backbone.cpu_matmul``: how the velocity network's linear layers multiply on the CPU."""
+"""``backbone.cpu_matmul``: how the velocity network's linear layers multiply and the VAE's 3D
+convolutions convolve on the CPU."""
 
 
 def _onednn_linear(h: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
@@ -233,9 +241,10 @@ def onednn_linear_available() -> bool:
 
 def use_onednn(choice: str, device: str | torch.device) -> bool:
     """Whether ``backbone.cpu_matmul`` = ``choice`` runs the velocity network's linear layers
-    (with frozen weights: sampling, and guidance through the network) through oneDNN: ``auto``
-    on a CPU where oneDNN runs them, ``onednn`` there or a ValueError saying why not, ``blas``
-    never (torch's BLAS, as before 0.8.4). Equal to float rounding."""
+    (with frozen weights: sampling, and guidance through the network) and, from 0.8.5, the
+    VAE's 3D convolutions at every batch size through oneDNN: ``auto`` on a CPU where oneDNN
+    runs them, ``onednn`` there or a ValueError saying why not, ``blas`` never (torch's BLAS
+    and torch's own choice of convolution, as before 0.8.4). Equal to float rounding."""
     if choice not in CPU_MATMULS:
         raise ValueError(f"backbone.cpu_matmul={choice!r}: must be one of {CPU_MATMULS}")
     on_cpu = torch.device(device).type == "cpu"
@@ -290,6 +299,26 @@ class Linear(nn.Linear):
     def forward(self, h: torch.Tensor) -> torch.Tensor:
         """The layer's output (:func:`dense`)."""
         return dense(h, self.weight, self.bias, self.onednn)
+
+
+class Conv3d(nn.Conv3d):
+    """``nn.Conv3d`` (the same parameters and state-dict keys) that convolves through oneDNN
+    on the CPU while its weights are frozen (:func:`frozen_on_cpu`; with the input's gradient
+    when autograd records, guidance's decoder backward); ``onednn`` is set by
+    :meth:`VAE.use_onednn`. Torch itself takes oneDNN for a 3 x 3 x 3 convolution only from
+    batch 2 or a large input, and otherwise its own slower path: for the decoder's
+    (1, 32, 8, 8, 8) convolutions forward and backward 1.28 against 0.62 ms. At batch 2 and
+    more both are oneDNN's kernel, equal bit for bit."""
+
+    onednn = False
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        """The layer's output; through ``torch.mkldnn_convolution`` where it applies."""
+        if not (self.onednn and self.padding_mode == "zeros" and not isinstance(self.padding, str)
+                and frozen_on_cpu(h, self.weight, self.bias)):
+            return super().forward(h)
+        return torch.mkldnn_convolution(h, self.weight, self.bias, self.padding, self.stride, self.dilation,
+                                        self.groups)
 
 
 def token_mlp(mlp: nn.Sequential, h: torch.Tensor, onednn: bool = False) -> torch.Tensor:
