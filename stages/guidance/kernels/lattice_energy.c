@@ -132,36 +132,36 @@ static void coarse_plane(const float *planes, int r, int n, int i, const AxisTab
 
 #define HIT_BLOCK 64
 
-/* The occupancy term of one object's hit list (its count-0 padding at the end skipped), its
- * gradient added into grad (R^3): blocks of hits, each gathered (the 8 corners, their weights,
- * the interpolated logit), then its softplus and sigmoid in one vector loop, then scattered. */
+/* The 8 coarse cells a lattice cell c (flat index in n^3) reads and their trilinear weights;
+ * returns its interpolated logit. */
+static float hit_corners(const float *x, int64_t c, int r, int n, const AxisTable *t, long *corner, float *weight) {
+    int64_t nn = (int64_t)n * n, rest = c % nn;
+    int i = (int)(c / nn), j = (int)(rest / n), k = (int)(rest % n);
+    long rr = (long)r * r, ilo = t->lo[i] * rr, ihi = t->hi[i] * rr, jlo = t->lo[j] * r, jhi = t->hi[j] * r;
+    long klo = t->lo[k], khi = t->hi[k];
+    float wi = t->w[i], wj = t->w[j], wk = t->w[k], a0 = 1.0f - wi, b0 = 1.0f - wj, c0 = 1.0f - wk;
+    corner[0] = ilo + jlo + klo; corner[1] = ilo + jlo + khi; corner[2] = ilo + jhi + klo; corner[3] = ilo + jhi + khi;
+    corner[4] = ihi + jlo + klo; corner[5] = ihi + jlo + khi; corner[6] = ihi + jhi + klo; corner[7] = ihi + jhi + khi;
+    weight[0] = a0 * b0 * c0; weight[1] = a0 * b0 * wk; weight[2] = a0 * wj * c0; weight[3] = a0 * wj * wk;
+    weight[4] = wi * b0 * c0; weight[5] = wi * b0 * wk; weight[6] = wi * wj * c0; weight[7] = wi * wj * wk;
+    float l = 0.0f;
+    for (int p = 0; p < 8; ++p) l += weight[p] * x[corner[p]];
+    return l;
+}
+
+/* The occupancy term of one object's hit list, its gradient added into grad (R^3): blocks of
+ * hits, each gathered (hit_corners), then its softplus and sigmoid in one vector loop, then
+ * scattered. Count-0 entries (the list's padding) add nothing, whatever their logit. */
 static double hit_terms(const float *x, const int64_t *hit_voxel, const float *hit_count, int k, float w_occ,
                         int r, int n, const AxisTable *t, float *grad) {
     double total = 0.0;
-    int64_t nn = (int64_t)n * n;
-    long rr = (long)r * r;
     long corner[HIT_BLOCK][8];
-    float weight[HIT_BLOCK][8], l[HIT_BLOCK], cnt[HIT_BLOCK], sp[HIT_BLOCK], gs[HIT_BLOCK];
+    float weight[HIT_BLOCK][8], l[HIT_BLOCK], sp[HIT_BLOCK], gs[HIT_BLOCK];
     while (k > 0 && hit_count[k - 1] == 0.0f) --k;
     for (int start = 0; start < k; start += HIT_BLOCK) {
         int m = k - start < HIT_BLOCK ? k - start : HIT_BLOCK;
-        for (int q = 0; q < m; ++q) {
-            int64_t c = hit_voxel[start + q], rest = c % nn;
-            int i = (int)(c / nn), j = (int)(rest / n), kk = (int)(rest % n);
-            long ilo = t->lo[i] * rr, ihi = t->hi[i] * rr, jlo = t->lo[j] * r, jhi = t->hi[j] * r;
-            long klo = t->lo[kk], khi = t->hi[kk];
-            float wi = t->w[i], wj = t->w[j], wk = t->w[kk], a0 = 1.0f - wi, b0 = 1.0f - wj, c0 = 1.0f - wk;
-            long *cq = corner[q];
-            float *wq = weight[q];
-            cq[0] = ilo + jlo + klo; cq[1] = ilo + jlo + khi; cq[2] = ilo + jhi + klo; cq[3] = ilo + jhi + khi;
-            cq[4] = ihi + jlo + klo; cq[5] = ihi + jlo + khi; cq[6] = ihi + jhi + klo; cq[7] = ihi + jhi + khi;
-            wq[0] = a0 * b0 * c0; wq[1] = a0 * b0 * wk; wq[2] = a0 * wj * c0; wq[3] = a0 * wj * wk;
-            wq[4] = wi * b0 * c0; wq[5] = wi * b0 * wk; wq[6] = wi * wj * c0; wq[7] = wi * wj * wk;
-            float v = 0.0f;
-            for (int p = 0; p < 8; ++p) v += wq[p] * x[cq[p]];
-            l[q] = v;
-            cnt[q] = hit_count[start + q];
-        }
+        const float *cnt = hit_count + start;
+        for (int q = 0; q < m; ++q) l[q] = hit_corners(x, hit_voxel[start + q], r, n, t, corner[q], weight[q]);
         #pragma omp simd
         for (int q = 0; q < m; ++q) {
             float v = l[q], e = expf(-fabsf(v)), inv = 1.0f / (1.0f + e);
@@ -169,6 +169,7 @@ static double hit_terms(const float *x, const int64_t *hit_voxel, const float *h
             gs[q] = w_occ * cnt[q] * ((v >= 0.0f ? inv : e * inv) - 1.0f);
         }
         for (int q = 0; q < m; ++q) {
+            if (cnt[q] == 0.0f) continue;
             total += cnt[q] * sp[q];
             for (int p = 0; p < 8; ++p) grad[corner[q][p]] += weight[q][p] * gs[q];
         }
@@ -203,8 +204,8 @@ int lattice_energy(const float *logits, int batch, int r, int factor, const floa
         #pragma omp for collapse(2) schedule(static)
         for (int b = 0; b < batch; ++b)
             for (int I = 0; I < n; ++I)
-                partial[(long)b * n + I] = lattice_plane(xk + (long)b * r * r * n, free_count + b * lattice, w_free[b], r,
-                                                         n, I, &t, planes + ((long)b * n + I) * plane, tmp, g);
+                partial[(long)b * n + I] = lattice_plane(xk + (long)b * r * r * n, free_count + b * lattice, w_free[b],
+                                                         r, n, I, &t, planes + ((long)b * n + I) * plane, tmp, g);
         #pragma omp for collapse(2) schedule(static)
         for (int b = 0; b < batch; ++b)
             for (int i = 0; i < r; ++i)
