@@ -292,6 +292,14 @@ def test_trainable_convolutions_keep_torchs_choice():
     torch.testing.assert_close(frozen, out.detach(), rtol=1e-5, atol=1e-6)
 
 
+def test_a_torch_without_onednn_convolution_keeps_torchs_choice(monkeypatch):
+    """Where this torch exposes no ``torch.mkldnn_convolution`` the VAE convolves as torch chooses."""
+    vae = VAE(TinyConfig())
+    monkeypatch.delattr(torch, "mkldnn_convolution")
+    vae.use_onednn(True)
+    assert not any(m.onednn for m in vae.modules() if isinstance(m, Conv3d))
+
+
 def test_cpu_matmul_choices_are_checked_before_any_work(monkeypatch):
     """``blas`` never uses oneDNN, ``auto`` only on a CPU where it runs, and ``onednn`` off the
     CPU, on a torch without oneDNN or an unknown choice is refused, naming the key, when the

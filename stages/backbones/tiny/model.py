@@ -106,8 +106,10 @@ class VAE(nn.Module):
         return grid_to_tokens(mean), grid_to_tokens(logvar.clamp(-12, 6))
 
     def use_onednn(self, onednn: bool) -> None:
-        """Convolve with frozen weights on the CPU through oneDNN at every batch size, or as
-        torch chooses (:class:`Conv3d`; equal to float rounding)."""
+        """Convolve with frozen weights on the CPU through oneDNN at every batch size (where this
+        torch exposes ``torch.mkldnn_convolution``), or as torch chooses (:class:`Conv3d`; equal
+        to float rounding)."""
+        onednn = onednn and hasattr(torch, "mkldnn_convolution")
         for module in self.modules():
             if isinstance(module, Conv3d):
                 module.onednn = onednn
