@@ -269,10 +269,31 @@ def test_the_decoder_convolves_through_onednn_at_batch_one():
 
     (logits_fast, grad_fast), calls = _onednn_convolutions(lambda: decoded(fast))
     (logits_plain, grad_plain), plain_calls = _onednn_convolutions(lambda: decoded(plain))
-    assert calls >= len(convs) and plain_calls < calls
+    assert calls >= 2 * len(convs) and plain_calls < calls, "forward and input gradient through oneDNN"
     torch.testing.assert_close(logits_fast, logits_plain, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(grad_fast, grad_plain, rtol=1e-4, atol=1e-4 * float(grad_plain.abs().max()))
     assert grad_fast.abs().max() > 0
+
+
+@pytest.mark.skipif(not onednn_linear_available(), reason="this torch build has no oneDNN")
+@pytest.mark.parametrize("kernel,padding", [(3, 0), (3, 1), (3, 2), (1, 0), (2, 1)])
+def test_the_input_gradient_of_one_object_is_the_flipped_convolution(kernel: int, padding: int):
+    """At batch 1 a frozen stride-1 layer's input gradient is a oneDNN convolution with the
+    flipped, channel-transposed kernel: torch's gradient to float rounding at every padding."""
+    torch.manual_seed(kernel * 10 + padding)
+    layer = Conv3d(3, 5, kernel, padding=padding).requires_grad_(False)
+    h = torch.randn(1, 3, 6, 7, 5)
+    results = []
+    for onednn in (False, True):
+        layer.onednn = onednn
+        hs = h.clone().requires_grad_(True)
+        out = layer(hs)
+        weights = torch.linspace(-1, 1, out.numel()).view_as(out)
+        results.append((out.detach(), torch.autograd.grad(out, hs, weights)[0]))
+    (out_torch, grad_torch), (out_onednn, grad_onednn) = results
+    torch.testing.assert_close(out_onednn, out_torch, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(grad_onednn, grad_torch, rtol=1e-5, atol=1e-5)
+    assert grad_torch.abs().max() > 0.1
 
 
 @pytest.mark.skipif(not onednn_linear_available(), reason="this torch build has no oneDNN")

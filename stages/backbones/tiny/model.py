@@ -303,14 +303,37 @@ class Linear(nn.Linear):
         return dense(h, self.weight, self.bias, self.onednn)
 
 
+class _FrozenOneDNNConv3d(torch.autograd.Function):
+    """oneDNN's stride-1 3D convolution of one object with the backward of its input (frozen
+    weights) as another oneDNN convolution: the output's gradient convolved with the kernel
+    flipped in space and transposed in channels, padded by k - 1 - p. Torch's own backward
+    of the operator chooses its slower path at batch 1, as its forward would."""
+
+    @staticmethod
+    def forward(ctx, h: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, padding: tuple) -> torch.Tensor:
+        ctx.save_for_backward(weight)
+        ctx.padding = padding
+        return torch.mkldnn_convolution(h, weight, bias, padding, (1, 1, 1), (1, 1, 1), 1)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None, None, None]:
+        (weight,) = ctx.saved_tensors
+        adjoint = weight.flip(2, 3, 4).transpose(0, 1).contiguous()
+        padding = tuple(k - 1 - p for k, p in zip(weight.shape[2:], ctx.padding))
+        grad_input = torch.mkldnn_convolution(grad.contiguous(), adjoint, None, padding, (1, 1, 1), (1, 1, 1), 1)
+        return grad_input, None, None, None
+
+
 class Conv3d(nn.Conv3d):
     """``nn.Conv3d`` (the same parameters and state-dict keys) that convolves through oneDNN
     on the CPU while its weights are frozen (:func:`frozen_on_cpu`; with the input's gradient
     when autograd records, guidance's decoder backward); ``onednn`` is set by
     :meth:`VAE.use_onednn`. Torch itself takes oneDNN for a 3 x 3 x 3 convolution only from
     batch 2 or a large input, and otherwise its own slower path: for the decoder's
-    (1, 32, 8, 8, 8) convolutions forward and backward 1.28 against 0.62 ms. At batch 2 and
-    more both are oneDNN's kernel, equal bit for bit."""
+    (1, 32, 8, 8, 8) convolutions forward 0.39 against 0.12 ms. At batch 2 and more both are
+    oneDNN's kernel, equal bit for bit. At batch 1 a stride-1 layer's input gradient is a
+    oneDNN convolution too (:class:`_FrozenOneDNNConv3d`), since torch's backward of the
+    operator takes its slower path there."""
 
     onednn = False
 
@@ -319,8 +342,16 @@ class Conv3d(nn.Conv3d):
         if not (self.onednn and self.padding_mode == "zeros" and not isinstance(self.padding, str)
                 and frozen_on_cpu(h, self.weight, self.bias)):
             return super().forward(h)
+        if torch.is_grad_enabled() and h.shape[0] == 1 and self._stride_one():
+            return _FrozenOneDNNConv3d.apply(h, self.weight, self.bias, self.padding)
         return torch.mkldnn_convolution(h, self.weight, self.bias, self.padding, self.stride, self.dilation,
                                         self.groups)
+
+    def _stride_one(self) -> bool:
+        """Stride and dilation 1, one group, padding at most k - 1: the input gradient is then
+        a convolution of the same kind."""
+        unit = self.stride == (1, 1, 1) and self.dilation == (1, 1, 1) and self.groups == 1
+        return unit and all(p <= k - 1 for k, p in zip(self.kernel_size, self.padding))
 
 
 def token_mlp(mlp: nn.Sequential, h: torch.Tensor, onednn: bool = False) -> torch.Tensor:
