@@ -169,11 +169,11 @@ def energy_alone(cfg: DictConfig, likelihood, obs, logits: torch.Tensor, chunk: 
 
 def _gflop(fn) -> float:
     """Matrix-multiply and convolution GFLOP of one call (torch's FLOP counter, taught oneDNN's
-    linear layers by :func:`_count_onednn_linears`; elementwise work such as norms and
-    activations is not counted)."""
+    linear layers and convolutions by :func:`_count_onednn_operators`; elementwise work such as
+    norms and activations is not counted)."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    _count_onednn_linears()
+    _count_onednn_operators()
 
     with FlopCounterMode(display=False) as counter:
         fn()
@@ -181,16 +181,21 @@ def _gflop(fn) -> float:
 
 
 @functools.lru_cache(maxsize=1)
-def _count_onednn_linears() -> None:
+def _count_onednn_operators() -> None:
     """Register the FLOPs of oneDNN's linear layer (2 x rows x inputs x outputs, as for addmm)
-    with torch's FLOP counter, which counts only aten's products otherwise."""
+    and of its convolution called directly (the VAE's at batch 1, as for ``aten.convolution``)
+    with torch's FLOP counter, which counts only aten's generic products otherwise."""
     if not onednn_linear_available():
         return
-    from torch.utils.flop_counter import register_flop_formula
+    from torch.utils.flop_counter import conv_flop_count, register_flop_formula
 
     @register_flop_formula(torch.ops.mkldnn._linear_pointwise)
     def _linear_flop(x_shape, w_shape, *args, out_shape=None, **kwargs) -> int:
         return 2 * math.prod(x_shape[:-1]) * x_shape[-1] * w_shape[0]
+
+    @register_flop_formula(torch.ops.aten.mkldnn_convolution)
+    def _convolution_flop(x_shape, w_shape, *args, out_shape=None, **kwargs) -> int:
+        return conv_flop_count(x_shape, w_shape, out_shape, transposed=False)
 
 
 def matmul_rates(size: int = 2048, repeats: int = 5) -> dict[str, float | None]:

@@ -8,7 +8,7 @@ from omegaconf import OmegaConf
 from pipeline.bench import (_gflop, cpu_description, cpu_line, cpu_model, default_run_line, energy_alone,
                             interleaved_medians, matmul_line, matmul_peak_gflop_per_s, timed_pipeline)
 from stages.backbones.base import bf16_supported
-from stages.backbones.tiny.model import dense, onednn_linear_available
+from stages.backbones.tiny.model import Conv3d, dense, onednn_linear_available
 from stages.guidance.likelihoods import Rays, SubvoxelLikelihood
 from stages.guidance.ray_likelihood import BatchedRayObservations, ray_nll
 from tests.guidance.test_ray_likelihood import random_rays
@@ -79,6 +79,23 @@ def test_the_flop_count_is_the_same_through_onednn_and_blas():
         through_onednn = _gflop(lambda: dense(h, weight, bias, True))
         through_blas = _gflop(lambda: dense(h, weight, bias, False))
     assert through_onednn == through_blas == pytest.approx(2 * 50 * 24 * 40 / 1e9)
+
+
+@pytest.mark.skipif(not onednn_linear_available(), reason="this torch build has no oneDNN")
+def test_the_flop_count_of_a_convolution_is_the_same_through_onednn():
+    """The VAE's convolutions of one object call oneDNN's convolution directly, forward and
+    input gradient; the counter counts them as torch's own convolution and its backward."""
+    layer = Conv3d(4, 6, 3, padding=1).requires_grad_(False)
+    h = torch.randn(1, 4, 5, 5, 5)
+
+    def forward_and_input_gradient(onednn: bool) -> None:
+        layer.onednn = onednn
+        hs = h.clone().requires_grad_(True)
+        layer(hs).sum().backward()
+
+    through_onednn = _gflop(lambda: forward_and_input_gradient(True))
+    through_torch = _gflop(lambda: forward_and_input_gradient(False))
+    assert through_onednn == pytest.approx(through_torch) and through_torch == pytest.approx(2 * 2 * 125 * 6 * 4 * 27 / 1e9)
 
 
 def test_the_matmul_ceiling_is_the_faster_path_and_the_report_names_both():
