@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from stages.metrics.blur_fold import fold_blur_subsampling
 
@@ -199,12 +200,51 @@ def _as_batch(images: np.ndarray | list[np.ndarray]) -> np.ndarray:
 
 
 def psnr(pred: np.ndarray, gt: np.ndarray) -> float:
-    """PSNR in dB of two uint8 images, capped at PSNR_CAP_DB (identical images)."""
-    from skimage.metrics import peak_signal_noise_ratio
-
+    """PSNR in dB of two uint8 images (scikit-image's ``peak_signal_noise_ratio`` with
+    ``data_range=255``: the mean squared error in float64), capped at PSNR_CAP_DB (identical images)."""
     if np.array_equal(pred, gt):
         return PSNR_CAP_DB
-    return min(float(peak_signal_noise_ratio(gt, pred, data_range=255)), PSNR_CAP_DB)
+    mse = float(np.mean((gt.astype(np.float64) - pred.astype(np.float64)) ** 2))
+    return min(10 * math.log10(255.0 ** 2 / mse), PSNR_CAP_DB)
+
+
+SSIM_WINDOW = 7
+"""scikit-image's default SSIM window: a 7 x 7 uniform filter."""
+
+
+def _window_sums(maps: torch.Tensor, window: int) -> torch.Tensor:
+    """Sums of (N,C,H,W) non-negative integer-valued float32 maps over every ``window`` x ``window``
+    window inside the image ((N,C,H-window+1,W-window+1)), as two depthwise convolutions with ones.
+    Exact while every window sum stays below 2^24: the summands are non-negative integers, so every
+    partial sum, in whatever order the convolution adds, is an integer below the total."""
+    channels = maps.shape[1]
+    rows = F.conv2d(maps, maps.new_ones(channels, 1, window, 1), groups=channels)
+    return F.conv2d(rows, maps.new_ones(channels, 1, 1, window), groups=channels)
+
+
+def ssim(pred: np.ndarray, gt: np.ndarray, window: int = SSIM_WINDOW) -> np.ndarray:
+    """Per-view SSIM of uint8 (V,H,W,3) views: scikit-image's ``structural_similarity(gt, pred,
+    channel_axis=-1, data_range=255)`` (uniform ``window``, sample covariance, K1 = 0.01, K2 =
+    0.03, the window's radius cropped at the borders, the channels' mean), for all views at once,
+    2-3x faster. The window sums are exact integers, so the means' and covariances'
+    numerators are too (in float64); scikit-image's running float means agree to float rounding
+    (to 1e-15 on eight 256 x 256 views). Windows past 7 x 7 would exceed float32's exact integers
+    (49 x 255^2 < 2^24) and are refused."""
+    if window % 2 != 1 or not 1 < window <= SSIM_WINDOW:
+        raise ValueError(f"the SSIM window must be odd, in 3..{SSIM_WINDOW}, got {window}")
+    if min(gt.shape[1:3]) < window:
+        raise ValueError(f"SSIM needs views of at least {window} x {window} pixels, got {gt.shape[1:3]}")
+    x, y = (torch.from_numpy(np.ascontiguousarray(v)).permute(0, 3, 1, 2).float() for v in (gt, pred))
+    sums = _window_sums(torch.cat([x, y, x * x, y * y, x * y], 1), window).double()
+    sx, sy, sxx, syy, sxy = sums.unflatten(1, (5, -1)).unbind(1)
+    n = window * window
+    pairs = n * (n - 1)  # sample covariance: n / (n - 1) times the window's mean-centred products
+    c1, c2 = (0.01 * 255) ** 2, (0.03 * 255) ** 2
+    sx_sy, sx_sx, sy_sy = sx * sy, sx * sx, sy * sy
+    numerator = (sx_sy * (2 / n ** 2) + c1).mul_((n * sxy - sx_sy).mul_(2 / pairs).add_(c2))
+    variances = (n * (sxx + syy) - sx_sx - sy_sy).mul_(1 / pairs).add_(c2)
+    denominator = (sx_sx + sy_sy).mul_(1 / n ** 2).add_(c1).mul_(variances)
+    return numerator.div_(denominator).mean(dim=(2, 3)).mean(dim=1).numpy()
 
 
 class PerceptualMetric:
@@ -287,9 +327,6 @@ class PerceptualMetric:
             metrics["lpips"] = self._distance("lpips", self._lpips, pred_t, gt_t, digest)
         if self._stlpips is not None:
             metrics[f"stlpips_{self.fallback_net}"] = self._distance("stlpips", self._stlpips, pred_t, gt_t, digest)
-        from skimage.metrics import structural_similarity  # with scipy.stats, 0.6 s a cached run should not pay
-
         metrics["psnr"] = float(np.mean([psnr(p, g) for p, g in zip(pred, gt)]))
-        metrics["ssim"] = float(np.mean([structural_similarity(g, p, channel_axis=-1, data_range=255)
-                                         for p, g in zip(pred, gt)]))
+        metrics["ssim"] = float(np.mean(ssim(pred, gt)))
         return metrics

@@ -57,6 +57,42 @@ def test_different_images_score_worse(metric):
     assert np.isfinite(result["psnr"]) and result["psnr"] < 30 and result["ssim"] < 0.9
 
 
+def noisy_pair(seed: int, shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """Rendered-like views (white borders, flat patches, saturated pixels) and a noisy copy."""
+    rng = np.random.default_rng(seed)
+    gt = images(seed, shape[0], shape[1])[:, :, : shape[2]].copy()
+    gt[:, ::5] = 0
+    noise = rng.integers(-60, 61, gt.shape)
+    return np.clip(gt.astype(int) + noise, 0, 255).astype(np.uint8), gt
+
+
+@pytest.mark.parametrize("shape, window", [((3, 64, 64), 7), ((2, 40, 56), 7), ((1, 8, 16), 7), ((2, 24, 32), 3),
+                                           ((1, 16, 16), 5)])
+def test_ssim_and_psnr_equal_scikit_image(shape, window):
+    from skimage.metrics import peak_signal_noise_ratio, structural_similarity
+
+    pred, gt = noisy_pair(sum(shape), shape)
+    expected = [structural_similarity(g, p, channel_axis=-1, data_range=255, win_size=window) for p, g in zip(pred, gt)]
+    np.testing.assert_allclose(perceptual.ssim(pred, gt, window), expected, rtol=0, atol=1e-12)
+    for p, g in zip(pred, gt):
+        assert perceptual.psnr(p, g) == pytest.approx(peak_signal_noise_ratio(g, p, data_range=255), abs=1e-12)
+
+
+def test_ssim_window_sums_are_exact_at_the_largest_values():
+    white = np.full((1, 7, 7, 3), 255, np.uint8)
+    sums = perceptual._window_sums(torch.from_numpy(white).permute(0, 3, 1, 2).float() ** 2, perceptual.SSIM_WINDOW)
+    assert sums.shape == (1, 3, 1, 1) and bool((sums == 49 * 255 ** 2).all())
+    assert perceptual.ssim(white, white)[0] == 1.0
+
+
+@pytest.mark.parametrize("bad", [dict(window=9), dict(window=4), dict(size=6)])
+def test_ssim_refuses_what_it_cannot_compute_exactly(bad):
+    size = bad.pop("size", 16)
+    views = np.zeros((1, size, size, 3), np.uint8)
+    with pytest.raises(ValueError, match="SSIM"):
+        perceptual.ssim(views, views, **bad)
+
+
 def test_channels_last_networks_give_the_plain_layout_value(empty_hub):
     """The metric runs its network channels-last and its first layer folded
     (stages.metrics.blur_fold) for speed; the value is the one the package's own contiguous,
