@@ -232,6 +232,9 @@ def ssim(pred: np.ndarray, gt: np.ndarray, window: int = SSIM_WINDOW) -> np.ndar
     (49 x 255^2 < 2^24) and are refused."""
     if window % 2 != 1 or not 1 < window <= SSIM_WINDOW:
         raise ValueError(f"the SSIM window must be odd, in 3..{SSIM_WINDOW}, got {window}")
+    if pred.shape != gt.shape or gt.ndim != 4 or pred.dtype != np.uint8 or gt.dtype != np.uint8:
+        raise ValueError(f"SSIM compares uint8 views (V,H,W,C) of one shape, got {pred.dtype} {pred.shape} "
+                         f"and {gt.dtype} {gt.shape}")
     if min(gt.shape[1:3]) < window:
         raise ValueError(f"SSIM needs views of at least {window} x {window} pixels, got {gt.shape[1:3]}")
     x, y = (torch.from_numpy(np.ascontiguousarray(v)).permute(0, 3, 1, 2).float() for v in (gt, pred))

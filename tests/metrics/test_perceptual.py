@@ -85,12 +85,14 @@ def test_ssim_window_sums_are_exact_at_the_largest_values():
     assert perceptual.ssim(white, white)[0] == 1.0
 
 
-@pytest.mark.parametrize("bad", [dict(window=9), dict(window=4), dict(size=6)])
+@pytest.mark.parametrize("bad", [dict(window=9), dict(window=4), dict(size=6), dict(dtype=np.uint16),
+                                 dict(other=(1, 16, 8, 3))])
 def test_ssim_refuses_what_it_cannot_compute_exactly(bad):
     size = bad.pop("size", 16)
-    views = np.zeros((1, size, size, 3), np.uint8)
+    views = np.zeros((1, size, size, 3), bad.pop("dtype", np.uint8))
+    other = np.zeros(bad.pop("other"), np.uint8) if "other" in bad else views
     with pytest.raises(ValueError, match="SSIM"):
-        perceptual.ssim(views, views, **bad)
+        perceptual.ssim(other, views, **bad)
 
 
 def test_channels_last_networks_give_the_plain_layout_value(empty_hub):
