@@ -167,6 +167,15 @@ def test_viewpoints_counts_distinct_origins():
     assert viewpoints(rays) == 3
 
 
+def test_viewpoints_equals_the_distinct_rows_in_any_order():
+    rng = np.random.default_rng(0)
+    centres = rng.normal(size=(4, 3))
+    origins = np.concatenate([np.tile(centres[i], (n, 1)) for i, n in zip([2, 0, 2, 3, 1, 0], [5, 3, 1, 4, 2, 6])])
+    for order in (origins, origins[rng.permutation(len(origins))]):
+        rays = Rays.make(order, rng.normal(size=order.shape) * 0.1)
+        assert viewpoints(rays) == len(np.unique(order, axis=0)) == 4
+
+
 def test_seen_free_excludes_the_surface_voxel():
     rays = Rays.make(np.array([[0.0, 0.0, 2.0]]), np.array([[0.01, 0.01, 0.01]]))
     seen = seen_free(rays, R)
