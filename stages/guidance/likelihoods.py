@@ -212,11 +212,13 @@ class SubvoxelLikelihood:
         return (rays.points + direction * (self.surface_depth / resolution)).clamp(-0.5, 0.5)
 
     def _outside_band(self, rays: Rays, flat: torch.Tensor, lattice: int, resolution: int) -> torch.Tensor:
-        """Whether each lattice cell's centre lies at least free_band voxels from every observed point."""
+        """Whether each lattice cell's centre lies at least free_band voxels from every observed point
+        (the query on every core: the same distances, about half the time on two)."""
         if flat.numel() == 0 or self.free_band == 0:
             return torch.ones(flat.shape[0], dtype=torch.bool)
         band = self.free_band / resolution
-        dist, _ = cKDTree(rays.points.numpy()).query(_cell_centres(flat, lattice), distance_upper_bound=band)
+        dist, _ = cKDTree(rays.points.numpy()).query(_cell_centres(flat, lattice), distance_upper_bound=band,
+                                                     workers=-1)
         return torch.from_numpy(dist >= band)
 
     def _free_mask(self, rays: Rays, free: torch.Tensor, lattice: int, resolution: int) -> torch.Tensor:
