@@ -109,7 +109,7 @@ def viewpoints(rays: Rays) -> int:
     """How many distinct origins (camera centres) the observed rays start from. A view's rays are
     stored one after another and share its origin, so the rows equal to the one before are
     dropped first (the same set of rows, a handful left); ``torch.unique`` over every ray's row
-    took 0.27 s of an object's 0.56 s decode at five views."""
+    took 0.27 s of an object's 0.56 s fill at five views."""
     origins = torch.cat([rays.origins] + ([rays.background_origins] if rays.has_background else []))
     changes = torch.ones(len(origins), dtype=torch.bool)
     changes[1:] = (origins[1:] != origins[:-1]).any(dim=1)

@@ -228,7 +228,7 @@ def ssim(pred: np.ndarray, gt: np.ndarray, window: int = SSIM_WINDOW) -> np.ndar
     0.03, the window's radius cropped at the borders, the channels' mean), for all views at once,
     2-3x faster. The window sums are exact integers, so the means' and covariances'
     numerators are too (in float64); scikit-image's running float means agree to float rounding
-    (to 1e-15 on eight 256 x 256 views). Windows past 7 x 7 would exceed float32's exact integers
+    (to 1e-14 on the bench's novel views). Windows past 7 x 7 would exceed float32's exact integers
     (49 x 255^2 < 2^24) and are refused."""
     if window % 2 != 1 or not 1 < window <= SSIM_WINDOW:
         raise ValueError(f"the SSIM window must be odd, in 3..{SSIM_WINDOW}, got {window}")
