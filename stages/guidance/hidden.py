@@ -35,6 +35,9 @@ contradict an observation. The defaults were chosen on validation objects (docs/
 """
 from __future__ import annotations
 
+import hashlib
+from collections import OrderedDict
+
 import numpy as np
 import scipy.ndimage as ndimage
 import torch
@@ -46,14 +49,37 @@ FILL_MARGIN = 5.0
 """Filled voxels get the logit ``threshold + FILL_MARGIN`` (well inside the level set)."""
 
 
+SEEN_FREE_KEPT = 256
+"""Seen-free grids a process keeps (32 KB each at 32^3): a sweep's rows decode the same objects'
+rays again, and the traversal is 0.27 s of an object's fill at five views."""
+_SEEN_FREE: OrderedDict[str, np.ndarray] = OrderedDict()
+
+
+def rays_digest(rays: Rays, resolution: int) -> str:
+    """A digest of the rays' tensors (shapes and values) and the grid's resolution."""
+    digest = hashlib.blake2b(str(resolution).encode(), digest_size=16)
+    tensors = (rays.origins, rays.points) + ((rays.background_origins, rays.background_dirs) if rays.has_background else ())
+    for tensor in tensors:
+        digest.update(repr(tuple(tensor.shape)).encode())
+        digest.update(tensor.contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
 def seen_free(rays: Rays, resolution: int) -> np.ndarray:
     """Bool (R, R, R): voxels some observed ray crossed as free space (surface rays up to, not
-    including, their surface voxel; background half-lines everywhere they cross the cube)."""
-    crossed, _ = traverse_segments(rays.origins, rays.points, resolution, flat_cells(rays.points, resolution))
-    if rays.has_background:
-        background, _, _ = traverse_halflines(rays.background_origins, rays.background_dirs, resolution)
-        crossed = crossed + background
-    return (crossed > 0).reshape((resolution,) * 3).numpy()
+    including, their surface voxel; background half-lines everywhere they cross the cube). The
+    last :data:`SEEN_FREE_KEPT` grids are kept by :func:`rays_digest` and returned as copies."""
+    key = rays_digest(rays, resolution)
+    if key not in _SEEN_FREE:
+        crossed, _ = traverse_segments(rays.origins, rays.points, resolution, flat_cells(rays.points, resolution))
+        if rays.has_background:
+            background, _, _ = traverse_halflines(rays.background_origins, rays.background_dirs, resolution)
+            crossed = crossed + background
+        _SEEN_FREE[key] = (crossed > 0).reshape((resolution,) * 3).numpy()
+        while len(_SEEN_FREE) > SEEN_FREE_KEPT:
+            _SEEN_FREE.popitem(last=False)
+    _SEEN_FREE.move_to_end(key)
+    return _SEEN_FREE[key].copy()
 
 
 def _off_boundary(mask: np.ndarray) -> np.ndarray:

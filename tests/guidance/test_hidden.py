@@ -7,6 +7,7 @@ import itertools
 import numpy as np
 import pytest
 
+from stages.guidance import hidden
 from stages.guidance.hidden import (closed_voids, enclosing_directions, fill_hidden, hidden_cavities, seen_free,
                                     viewpoints)
 from stages.guidance.likelihoods import Rays
@@ -174,6 +175,31 @@ def test_viewpoints_equals_the_distinct_rows_in_any_order():
     for order in (origins, origins[rng.permutation(len(origins))]):
         rays = Rays.make(order, rng.normal(size=order.shape) * 0.1)
         assert viewpoints(rays) == len(np.unique(order, axis=0)) == 4
+
+
+def test_seen_free_is_kept_per_ray_set_and_returned_as_a_copy(monkeypatch):
+    monkeypatch.setattr(hidden, "_SEEN_FREE", type(hidden._SEEN_FREE)())
+    traversals, real = [], hidden.traverse_segments
+    monkeypatch.setattr(hidden, "traverse_segments", lambda *args: traversals.append(1) or real(*args))
+
+    def rays(z: float) -> Rays:
+        return Rays.make(np.array([[0.0, 0.0, 2.0]]), np.array([[0.01, 0.01, z]]),
+                         np.array([[0.0, 2.0, 0.0]]), np.array([[0.0, -1.0, 0.0]]))
+
+    first = seen_free(rays(0.01), R)
+    expected = first.copy()
+    first[:] = False
+    assert np.array_equal(seen_free(rays(0.01), R), expected) and expected.any() and len(traversals) == 1
+    seen_free(rays(0.02), R)
+    assert len(traversals) == 2
+
+
+def test_seen_free_keeps_a_bounded_number_of_grids(monkeypatch):
+    monkeypatch.setattr(hidden, "SEEN_FREE_KEPT", 2)
+    monkeypatch.setattr(hidden, "_SEEN_FREE", type(hidden._SEEN_FREE)())
+    for z in (0.01, 0.02, 0.03):
+        seen_free(Rays.make(np.array([[0.0, 0.0, 2.0]]), np.array([[0.01, 0.01, z]])), R)
+    assert len(hidden._SEEN_FREE) == 2
 
 
 def test_seen_free_excludes_the_surface_voxel():
