@@ -70,16 +70,22 @@ def seen_free(rays: Rays, resolution: int) -> np.ndarray:
     including, their surface voxel; background half-lines everywhere they cross the cube). The
     last :data:`SEEN_FREE_KEPT` grids are kept by :func:`rays_digest` and returned as copies."""
     key = rays_digest(rays, resolution)
-    if key not in _SEEN_FREE:
-        crossed, _ = traverse_segments(rays.origins, rays.points, resolution, flat_cells(rays.points, resolution))
-        if rays.has_background:
-            background, _, _ = traverse_halflines(rays.background_origins, rays.background_dirs, resolution)
-            crossed = crossed + background
-        _SEEN_FREE[key] = (crossed > 0).reshape((resolution,) * 3).numpy()
-        while len(_SEEN_FREE) > SEEN_FREE_KEPT:
-            _SEEN_FREE.popitem(last=False)
-    _SEEN_FREE.move_to_end(key)
-    return _SEEN_FREE[key].copy()
+    grid = _SEEN_FREE.pop(key, None)
+    if grid is None:
+        grid = _crossed_free(rays, resolution)
+    _SEEN_FREE[key] = grid
+    while len(_SEEN_FREE) > SEEN_FREE_KEPT:
+        _SEEN_FREE.popitem(last=False)
+    return grid.copy()
+
+
+def _crossed_free(rays: Rays, resolution: int) -> np.ndarray:
+    """:func:`seen_free`'s grid, traversed."""
+    crossed, _ = traverse_segments(rays.origins, rays.points, resolution, flat_cells(rays.points, resolution))
+    if rays.has_background:
+        background, _, _ = traverse_halflines(rays.background_origins, rays.background_dirs, resolution)
+        crossed = crossed + background
+    return (crossed > 0).reshape((resolution,) * 3).numpy()
 
 
 def _off_boundary(mask: np.ndarray) -> np.ndarray:
