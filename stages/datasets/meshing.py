@@ -33,6 +33,9 @@ def load_mesh(path: str | Path) -> trimesh.Trimesh:
         if not geoms:
             raise MeshError(f"mesh {path} contains no triangle geometry")
         loaded = trimesh.util.concatenate(geoms)
+    if isinstance(loaded, trimesh.PointCloud) and len(loaded.vertices):
+        raise MeshError(f"mesh {path} holds {len(loaded.vertices)} points and no faces: a mesh with triangles is needed "
+                        "(observed points go in observations=files, README 'Your own data')")
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.vertices) == 0:
         raise MeshError(f"mesh {path} is empty")
     if len(loaded.faces) == 0:

@@ -113,7 +113,11 @@ def test_bad_folders_and_meshes_fail_naming_the_culprit(tmp_path):
     with pytest.raises(MeshError, match="m.obj"):
         mesh_folder(tmp_path)
     (tmp_path / "empty" / "m.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
-    with pytest.raises(MeshError, match="m.obj"):
+    with pytest.raises(MeshError, match=r"m\.obj holds 3 points and no faces"):
+        mesh_folder(tmp_path)
+    (tmp_path / "empty" / "m.obj").unlink()
+    trimesh.PointCloud(np.random.default_rng(0).uniform(size=(50, 3))).export(tmp_path / "empty" / "m.ply")
+    with pytest.raises(MeshError, match=r"m\.ply holds 50 points and no faces"):
         mesh_folder(tmp_path)
     with pytest.raises(MeshError, match="model.obj"):
         gso30(tmp_path)
