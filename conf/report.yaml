@@ -1,8 +1,8 @@
-# `python -m pipeline.report table=table2` (or table1, or any sweep's experiment name).
+# `python -m pipeline.report table=table2` (or any ablation's name: table1, steps, ...; any other sweep: experiment=<name>).
 defaults:
   - _self_
 table: table2
-experiment: null         # MLflow experiment to read (default: the table's name; ablations use ablation_<knob>); when given, also the output files' name
+experiment: null         # MLflow experiment to read (default: the one conf/ablation/<table>.yaml writes to); when given, also the output files' name
 tracking:
   uri: null
 paths:
@@ -18,6 +18,7 @@ tables:
       - {id: 3_lambda_f2, md: "(+) λf = 2", tex: '(+) $\lambda_f = 2$', paper_cd: 3.54, paper_lpips: 0.275}
       - {id: 4_steps200, md: "(+) Increase steps to 200", tex: "(+) Increase steps to 200", paper_cd: 0.98, paper_lpips: 0.228}
       - {id: 5_cooldown, md: "(+) Guidance weight cooldown", tex: "(+) Guidance weight cooldown", paper_cd: 1.45, paper_lpips: 0.220}
+  table2_subvoxel: ${tables.table2}   # the same rows under the default likelihood (+ablation=table2_subvoxel)
   validation:
     rows:   # docs/guidance.md: the cumulative path to the defaults, then three alternatives
       - {id: 1_previous_default, md: "previous default (voxel, margin 1, through network, λg 64, λf 2, CFG 1)", tex: "previous default"}

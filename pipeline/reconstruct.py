@@ -15,8 +15,9 @@ capture_result entry's files are published into `out` (default
     uncertain.ply        with an ensemble (sampler.ensemble > 1, e.g. sampler=ensemble): the centres of
                          the voxels its samples disagree on, in the mesh's frame
 
-Bad input (a capture the reader refuses, a bad config value) prints one `error:` line naming the
-file or key and exits with code 2, having written nothing.
+Bad input (a capture the reader refuses, a bad config value, an `out` that is a file or a folder
+holding anything but an earlier reconstruction) prints one `error:` line naming the file or key
+and exits with code 2, having written nothing.
 """
 from __future__ import annotations
 
@@ -32,9 +33,11 @@ from omegaconf import DictConfig, OmegaConf
 from pipeline import config as _config  # noqa: F401  (registers ${repo_root:})
 from pipeline.capture_graph import RESULT, capture_graph
 from stages.atomic import fsync_dir
-from stages.capture_result import result_files
+from stages.capture_result import UNCERTAIN_FILE, WRITES, result_files
 
 EXIT_BAD_INPUT = 2
+RESULT_NAMES = frozenset((*WRITES, UNCERTAIN_FILE))
+"""Every file a reconstruction may publish (an ensemble's adds uncertain.ply)."""
 
 
 def output_folder(cfg: DictConfig, capture_name: str) -> Path:
@@ -42,9 +45,24 @@ def output_folder(cfg: DictConfig, capture_name: str) -> Path:
     return Path(cfg.out) if cfg.out else Path(cfg.paths.outputs) / "reconstruct" / capture_name
 
 
+def check_output_folder(out: Path) -> None:
+    """Refuse an ``out`` that publishing would destroy: publishing replaces the whole folder, so
+    it must be missing, empty, or hold only the files of an earlier reconstruction."""
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise ValueError(f"out={out} is a file; give a folder for the reconstruction (it is created when missing)")
+    foreign = sorted(p.name for p in out.iterdir() if p.name not in RESULT_NAMES or not p.is_file())
+    if foreign:
+        shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+        raise ValueError(f"out={out} holds {shown}, which a reconstruction did not write; the reconstruction "
+                         "replaces its folder, so give a new or empty folder (or an earlier reconstruction's)")
+
+
 def publish(entry: Path, out: Path, names: tuple[str, ...]) -> None:
     """Copy the entry's files ``names`` into a hidden folder beside ``out``, then rename it into
-    place (a previous ``out`` is moved aside first and removed after)."""
+    place (a previous ``out``, checked by check_output_folder, is moved aside first and removed after)."""
+    check_output_folder(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     token = f"{os.getpid()}-{secrets.token_hex(4)}"
     staged, aside = out.parent / f".{out.name}.tmp-{token}", out.parent / f".{out.name}.old-{token}"
@@ -71,6 +89,8 @@ def reconstruct(cfg: DictConfig) -> Path:
     from pipeline.__main__ import run_job
     from pipeline.experiment import Experiment
 
+    if cfg.out:
+        check_output_folder(Path(cfg.out))
     run_job(cfg)
     experiment = Experiment(cfg, progress=False, graph=capture_graph(cfg))
     entry = experiment.executor.resolve()[RESULT].entries[0]

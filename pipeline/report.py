@@ -324,12 +324,41 @@ def ensemble_sentence(runs: list[dict]) -> str:
             "their cells are not comparable.")
 
 
+def ablations() -> list[str]:
+    """The named sweeps (the ablation group's options, conf/ablation/)."""
+    return sorted(p.stem for p in (CONF_DIR / "ablation").glob("*.yaml"))
+
+
+def table_experiment(cfg: DictConfig) -> str:
+    """The MLflow experiment a table reads: ``experiment`` when given, else the one the
+    ablation of the table's name writes to (its ``tracking.experiment``), so that a report and
+    the sweep that fills it cannot disagree. Any other name is refused, listing the choices."""
+    if cfg.experiment:
+        return cfg.experiment
+    path = CONF_DIR / "ablation" / f"{cfg.table}.yaml"
+    if not path.is_file():
+        raise SystemExit(f"unknown table {cfg.table!r}: choose one of {', '.join(ablations())} (the sweep "
+                         "`python -m pipeline +ablation=<name> -m` fills it), or name any other sweep's MLflow "
+                         "experiment with experiment=<name>")
+    return OmegaConf.load(path).tracking.experiment
+
+
+def no_runs_message(uri: str, experiment: str, ablation: str | None) -> str:
+    """What to run (the ablation that fills the experiment, when known) and which experiments
+    the store does hold, when an experiment has no finished run."""
+    from pipeline.tracking import experiment_names
+
+    held = experiment_names(uri)
+    where = f"experiments with runs there: {', '.join(held)}" if held else "the store holds no runs"
+    sweep = f"python -m pipeline +ablation={ablation} -m" if ablation else "its sweep"
+    return f"no finished runs in MLflow experiment '{experiment}' at {uri}; run {sweep} first ({where})"
+
+
 def build(table_name: str, uri: str, experiment: str, cfg: DictConfig) -> tuple[dict, str]:
     """The table structure (with its caption) and the perceptual metric's display name."""
     frame = latest_runs(uri, experiment)
     if frame.empty:
-        raise SystemExit(f"no finished runs in MLflow experiment '{experiment}' at {uri}; run the sweep first "
-                         f"(python -m pipeline +ablation={table_name} -m)")
+        raise SystemExit(no_runs_message(uri, experiment, None if cfg.experiment else table_name))
     col = perceptual_column(frame)
     name = col.split(".", 1)[1]
     spec = cfg.tables.get(table_name)
@@ -357,7 +386,7 @@ def main(cfg: DictConfig) -> None:
     from pipeline.tracking import resolve_tracking_uri
 
     uri = resolve_tracking_uri(cfg.tracking.uri, cfg.paths.outputs)
-    experiment = cfg.experiment or (cfg.table if cfg.table in cfg.tables else f"ablation_{cfg.table}")
+    experiment = table_experiment(cfg)
     table, perceptual = build(cfg.table, uri, experiment, cfg)
     stem = cfg.experiment or cfg.table
     md = write_all(cfg.table, table, perceptual, Path(cfg.paths.tables), stem)

@@ -492,6 +492,15 @@ def find_runs(uri: str, experiment_name: str, filter_string: str = "", finished_
     return runs_frame(_search_all(client, [experiment.experiment_id], " and ".join(c for c in clauses if c)))
 
 
+def experiment_names(uri: str) -> list[str]:
+    """The names of the store's experiments that hold at least one run, sorted (for messages
+    that say what a report could read instead)."""
+    client = _client(uri)
+    experiments = call_with_retry(client.search_experiments)
+    return sorted(e.name for e in experiments
+                  if call_with_retry(client.search_runs, [e.experiment_id], max_results=1))
+
+
 def find_child_runs(uri: str, parent_run_id: str) -> list[Run]:
     """The runs whose `mlflow.parentRunId` is `parent_run_id`, in the parent's experiment, oldest first."""
     client = _client(uri)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stages.rendering.cameras import Camera, backproject
+from stages.rendering.cameras import Camera, backproject, check_principal_point
 
 
 @dataclass
@@ -117,35 +117,81 @@ MAX_INVALID_DEPTH_FRACTION = 0.5
 """A depth view with more than this fraction of negative or non-finite pixels is refused."""
 
 
+VIEW_FORMAT = '{"views": [{"depth": "<file.npy>", "K": 3x3, "cam_to_world": 4x4}, ...]}'
+"""The shape of a depth-view observation file (README, 'Your own data')."""
+
+
 def _read_observation(path: Path) -> RaySet:
     if path.suffix == ".npz":
-        with np.load(path) as data:
-            points = np.asarray(data["points"], np.float64)
-            if points.ndim != 2 or points.shape[1] != 3:
-                raise ValueError(f"points must be (N, 3), got {points.shape}")
-            if "origins" in data:
-                origins = np.asarray(data["origins"], np.float64)
-                if origins.shape != points.shape:
-                    raise ValueError(f"origins {origins.shape} and points {points.shape} differ: give one origin "
-                                     "per point, or a single `origin` (3,)")
-            else:
-                origins = np.broadcast_to(np.asarray(data["origin"], np.float64).reshape(3), points.shape)
-        return clean(origins, points)
+        return _read_points(path)
     if path.suffix != ".json":
         raise ValueError("expected a .npz point file or a .json list of depth views")
-    spec = json.loads(path.read_text())
     depths, cams, invalid = [], [], 0
-    for k, view in enumerate(spec["views"]):
+    for k, view in enumerate(_view_entries(path)):
         depth, bad = _depth_view(path.parent / view["depth"], k)
-        cams.append(Camera.from_dict({"K": view["K"], "cam_to_world": view["cam_to_world"],
-                                      "width": depth.shape[1], "height": depth.shape[0]}))
+        cams.append(_view_camera(view, depth.shape, k))
         depths.append(depth)
         invalid += bad
     if len({d.shape for d in depths}) > 1:
         raise ValueError(f"depth views have different sizes {sorted({d.shape for d in depths})}")
+    if not any((d > 0).any() for d in depths):
+        raise ValueError(f"none of its {len(depths)} depth views has a reading (every pixel is 0 or invalid)")
     rays = from_views(np.stack(depths), cams, list(range(len(cams))))
     rays.dropped_invalid_depth = invalid
     return rays
+
+
+def _read_points(path: Path) -> RaySet:
+    """An .npz of ``points`` (N, 3) with ``origins`` (N, 3) or one ``origin`` (3,)."""
+    with np.load(path) as data:
+        if "points" not in data:
+            raise ValueError(f"no `points` array (N, 3) among {sorted(data.files)}")
+        points = np.asarray(data["points"], np.float64)
+        if points.ndim != 2 or points.shape[1] != 3:
+            raise ValueError(f"points must be (N, 3), got {points.shape}")
+        if "origins" in data:
+            origins = np.asarray(data["origins"], np.float64)
+            if origins.shape != points.shape:
+                raise ValueError(f"origins {origins.shape} and points {points.shape} differ: give one origin "
+                                 "per point, or a single `origin` (3,)")
+        elif "origin" in data:
+            origin = np.asarray(data["origin"], np.float64)
+            if origin.size != 3:
+                raise ValueError(f"origin must hold 3 numbers (the camera centre), got shape {origin.shape}")
+            origins = np.broadcast_to(origin.reshape(3), points.shape)
+        else:
+            raise ValueError("the rays' origins are missing: add `origins` (N, 3), one per point, or a single "
+                             f"`origin` (3,) (found {sorted(data.files)})")
+    return clean(origins, points)
+
+
+def _view_entries(path: Path) -> list[dict]:
+    """The views of a depth-view file, each a dict naming its depth file, K and cam_to_world."""
+    try:
+        spec = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"not valid JSON ({err})") from err
+    views = spec.get("views") if isinstance(spec, dict) else None
+    if not isinstance(views, list) or not views:
+        raise ValueError(f"expected a non-empty list of views: {VIEW_FORMAT}")
+    for k, view in enumerate(views):
+        missing = [key for key in ("depth", "K", "cam_to_world") if not isinstance(view, dict) or key not in view]
+        if missing:
+            raise ValueError(f"view {k} lacks {missing}: {VIEW_FORMAT}")
+        if not isinstance(view["depth"], str):
+            raise ValueError(f'view {k}: "depth" must be the name of a .npy file, got {view["depth"]!r}')
+    return views
+
+
+def _view_camera(view: dict, shape: tuple[int, int], index: int) -> Camera:
+    """One view's camera, its intrinsics checked against the depth map's size."""
+    try:
+        camera = Camera.from_dict({"K": view["K"], "cam_to_world": view["cam_to_world"],
+                                   "width": shape[1], "height": shape[0]})
+        check_principal_point(camera.K, camera.width, camera.height)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"view {index}: {err}") from err
+    return camera
 
 
 def _depth_view(path: Path, index: int) -> tuple[np.ndarray, int]:
@@ -153,7 +199,13 @@ def _depth_view(path: Path, index: int) -> tuple[np.ndarray, int]:
     a view that is mostly invalid is refused."""
     if not path.is_file():
         raise FileNotFoundError(f"view {index}: depth file {path} not found")
-    depth = np.asarray(np.load(path), np.float64)
+    try:
+        depth = np.load(path)
+    except (ValueError, OSError) as err:
+        raise ValueError(f"view {index}: cannot read {path.name} as a .npy array ({err})") from err
+    if not isinstance(depth, np.ndarray) or not np.issubdtype(depth.dtype, np.number):
+        raise ValueError(f"view {index}: {path.name} must hold one numeric (H, W) array of z-depths in metres")
+    depth = depth.astype(np.float64)
     if depth.ndim != 2:
         raise ValueError(f"view {index}: depth {path.name} must be (H, W), got {depth.shape}")
     bad = ~np.isfinite(depth) | (depth < 0)
@@ -188,13 +240,22 @@ def files_digest(paths: list[Path]) -> str:
         digest.update(path.name.encode())
         digest.update(path.read_bytes())
         if path.suffix == ".json":
-            try:
-                views = json.loads(path.read_text()).get("views", [])
-                for view in views:
-                    digest.update((path.parent / view["depth"]).read_bytes())
-            except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
-                raise ValueError(f"observation file {path}: {err}") from err
+            for depth in _depth_files(path):
+                digest.update(depth.read_bytes())
     return digest.hexdigest()
+
+
+def _depth_files(path: Path) -> list[Path]:
+    """The depth maps a depth-view file names, the file's structure checked and each map present."""
+    try:
+        views = _view_entries(path)
+    except ValueError as err:
+        raise ValueError(f"observation file {path}: {err}") from err
+    depths = [path.parent / view["depth"] for view in views]
+    for k, depth in enumerate(depths):
+        if not depth.is_file():
+            raise FileNotFoundError(f"observation file {path}: view {k}: depth file {depth} not found")
+    return depths
 
 
 def voxelize_points(points: np.ndarray, resolution: int) -> np.ndarray:

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from pipeline.report import no_runs_message
 from tests.conftest import REPO, mlflow_api, run_pipeline, tracked_runs as _runs
 
 
@@ -88,6 +89,8 @@ def test_table2_sweep_and_report(table2_store):
     assert "missing" not in md
     assert (store / "tables" / "table2.tex").read_text().count("\\\\") >= 6
     assert (store / "tables" / "table2.png").is_file()
+    assert no_runs_message(f"sqlite:///{store}/mlflow.db", "table1", "table1").endswith(
+        "run python -m pipeline +ablation=table1 -m first (experiments with runs there: table2)")
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL], ids=["sigint", "sigkill"])

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import resource
 import signal
 import subprocess
@@ -153,6 +154,69 @@ def test_invalid_depth_pixels_are_counted_and_a_mostly_invalid_view_is_refused(t
     worse, _ = _depth_file(tmp_path, "mostly_bad", 0.6)
     with pytest.raises(ValueError, match=r"mostly_bad\.json.*negative or non-finite"):
         load_user_observation(worse)
+
+
+def _view(**changes: object) -> dict:
+    pose = np.eye(4)
+    pose[:3, 3] = [0, 0, -1.5]
+    return {"depth": "d.npy", "K": [[30, 0, 16], [0, 30, 16], [0, 0, 1]], "cam_to_world": pose.tolist(), **changes}
+
+
+MALFORMED_OBSERVATIONS = [
+    ("not json", "{views: ", "not valid JSON"),
+    ("a list", [1, 2], "non-empty list of views"),
+    ("no views", {"views": []}, "non-empty list of views"),
+    ("views a dict", {"views": _view()}, "non-empty list of views"),
+    ("a view without K", {"views": [{"depth": "d.npy", "cam_to_world": np.eye(4).tolist()}]}, r"view 0 lacks \['K'\]"),
+    ("depth not a name", {"views": [_view(depth=3)]}, "must be the name of a .npy file"),
+    ("missing depth file", {"views": [_view(depth="gone.npy")]}, "view 0: depth file .*gone.npy not found"),
+    ("zero focal", {"views": [_view(K=[[0, 0, 16], [0, 0, 16], [0, 0, 1]])]}, "focal lengths must be positive"),
+    ("negative focal", {"views": [_view(K=[[-30, 0, 16], [0, -30, 16], [0, 0, 1]])]}, "must be positive"),
+    ("K 3x4", {"views": [_view(K=[[30, 0, 16, 0], [0, 30, 16, 0], [0, 0, 1, 0]])]}, "must be 3x3"),
+    ("K transposed", {"views": [_view(K=[[30, 0, 0], [0, 30, 0], [16, 16, 1]])]}, "transposed"),
+    ("K for another size", {"views": [_view(K=[[30, 0, 160], [0, 30, 160], [0, 0, 1]])]},
+     "principal point .* far outside the 32x32 image"),
+    ("a scaled pose", {"views": [_view(cam_to_world=(2 * np.eye(4)).tolist())]}, "view 0: .*not a rigid transform"),
+    ("no reading", {"views": [_view(depth="zero.npy")]}, "none of its 1 depth views has a reading"),
+    ("depth not npy", {"views": [_view(depth="text.npy")]}, "cannot read text.npy as a .npy array"),
+    ("depth booleans", {"views": [_view(depth="flags.npy")]}, "flags.npy must hold one numeric"),
+]
+
+
+@pytest.mark.parametrize("case, spec, message", MALFORMED_OBSERVATIONS, ids=[c[0] for c in MALFORMED_OBSERVATIONS])
+def test_a_malformed_depth_view_file_is_refused_naming_the_file_and_the_fault(tmp_path, case, spec, message):
+    """The loader refuses it with a message naming the file and what is wrong, never a bare
+    KeyError or TypeError; the cache key's digest, which reads the file first, either passes
+    it on to the loader or refuses it with the same message."""
+    from stages.observations import files_digest, load_user_observation
+
+    np.save(tmp_path / "d.npy", np.full((32, 32), 1.5))
+    np.save(tmp_path / "zero.npy", np.zeros((32, 32)))
+    np.save(tmp_path / "flags.npy", np.ones((32, 32), bool))
+    (tmp_path / "text.npy").write_text("1.5 1.5")
+    path = tmp_path / "obj.json"
+    path.write_text(spec if isinstance(spec, str) else json.dumps(spec))
+    pattern = rf"obj\.json: .*{message}"
+    with pytest.raises(ValueError, match=pattern):
+        load_user_observation(path)
+    try:
+        files_digest([path])
+    except (ValueError, FileNotFoundError) as err:
+        assert re.search(pattern, str(err)), str(err)
+
+
+@pytest.mark.parametrize("arrays, message", [
+    ({"points": np.zeros((4, 3))}, r"the rays. origins are missing: add `origins` \(N, 3\).*found \['points'\]"),
+    ({"points": np.zeros((4, 3)), "origin": np.zeros(2)}, r"origin must hold 3 numbers.*\(2,\)"),
+    ({"pts": np.zeros((4, 3)), "origin": np.zeros(3)}, r"no `points` array \(N, 3\) among \['origin', 'pts'\]"),
+], ids=["no origin", "a 2-vector origin", "no points"])
+def test_a_malformed_point_file_is_refused_naming_what_is_missing(tmp_path, arrays, message):
+    from stages.observations import load_user_observation
+
+    path = tmp_path / "obj.npz"
+    np.savez(path, **arrays)
+    with pytest.raises(ValueError, match=rf"obj\.npz: {message}"):
+        load_user_observation(path)
 
 
 def test_a_truncated_weights_file_is_refused_before_any_work(tmp_path):

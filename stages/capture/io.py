@@ -40,7 +40,7 @@ from scipy import ndimage, sparse
 from scipy.sparse import csgraph
 from scipy.spatial import cKDTree
 
-from stages.rendering.cameras import Camera, backproject
+from stages.rendering.cameras import Camera, backproject, check_intrinsics, check_principal_point
 
 RGB_FILE = "rgb.png"
 DEPTH_NPY = "depth.npy"
@@ -56,8 +56,6 @@ MAX_MEDIAN_DEPTH_M = 20.0
 """A median valid depth above this (metres) means the depth is not in metres."""
 MIN_MEDIAN_DEPTH_M = 0.01
 """A median valid depth below this (metres) means the depth is not in metres."""
-PRINCIPAL_POINT_MARGIN = 0.5
-"""The principal point may lie outside the image by at most this fraction of its width/height."""
 ALPHA_THRESHOLD = 128
 """Alpha values at or above this mark the object when the photo's alpha is the mask."""
 
@@ -306,14 +304,10 @@ def _number_array(path: Path, key: str, value: object) -> np.ndarray:
 def _parse_K(path: Path, value: object) -> np.ndarray:
     """3x3, finite, positive focal lengths, no skew, last row [0, 0, 1]."""
     K = _number_array(path, "K", value)
-    if K.shape != (3, 3):
-        raise CaptureError(path, f'"K" must be 3x3, got shape {K.shape}')
-    if not (K[0, 0] > 0 and K[1, 1] > 0):
-        raise CaptureError(path, f'"K" focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}')
-    if not np.array_equal(K[2], [0.0, 0.0, 1.0]) or K[1, 0] != 0:
-        raise CaptureError(path, f'"K" must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (is it transposed?), got {K.tolist()}')
-    if K[0, 1] != 0:
-        raise CaptureError(path, f'"K" has skew {K[0, 1]}: not supported')
+    try:
+        check_intrinsics(K)
+    except ValueError as exc:
+        raise CaptureError(path, str(exc)) from exc
     return K
 
 
@@ -365,12 +359,11 @@ def _parse_cam_to_world(path: Path, value: object) -> np.ndarray | None:
 
 
 def _check_principal_point(path: Path, K: np.ndarray, width: int, height: int) -> None:
-    """The principal point lies within the image grown by PRINCIPAL_POINT_MARGIN on each side."""
-    m = PRINCIPAL_POINT_MARGIN
-    cx, cy = K[0, 2], K[1, 2]
-    if not (-m * width <= cx <= (1 + m) * width and -m * height <= cy <= (1 + m) * height):
-        raise CaptureError(path, f"principal point ({cx}, {cy}) is far outside the {width}x{height} image "
-                                 "(is K for another image size?)")
+    """The principal point lies near the image (cameras.check_principal_point)."""
+    try:
+        check_principal_point(K, width, height)
+    except ValueError as exc:
+        raise CaptureError(path, str(exc)) from exc
 
 
 # Images -------------------------------------------------------------------------------------

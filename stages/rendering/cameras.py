@@ -45,10 +45,12 @@ class Camera:
 
     @classmethod
     def from_dict(cls, d: dict) -> "Camera":
-        """Inverse of :meth:`to_dict`; validates the pose is rigid."""
+        """Inverse of :meth:`to_dict`; validates the intrinsics and that the pose is rigid."""
+        K = np.asarray(d["K"], dtype=np.float64)
+        check_intrinsics(K)
         pose = np.asarray(d["cam_to_world"], dtype=np.float64)
         check_rigid(pose)
-        return cls(np.asarray(d["K"], dtype=np.float64), pose, int(d["width"]), int(d["height"]))
+        return cls(K, pose, int(d["width"]), int(d["height"]))
 
 
 def rigid_inverse(T: np.ndarray) -> np.ndarray:
@@ -70,6 +72,38 @@ def check_rigid(T: np.ndarray, tol: float = 1e-4) -> None:
         raise ValueError("camera pose is not a rigid transform (rotation part not orthonormal with det +1)")
     if np.abs(T[3] - [0, 0, 0, 1]).max() > tol:
         raise ValueError("camera pose last row must be [0, 0, 0, 1]")
+
+
+def check_intrinsics(K: np.ndarray) -> None:
+    """Raise ValueError unless K is a finite pinhole matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]
+    with positive focal lengths: a zero, negative or NaN focal length would otherwise back-project
+    every pixel to infinity or mirror the image, and a transposed K would put the principal point
+    in the last row."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise ValueError(f'"K" must be 3x3, got shape {K.shape}')
+    if not np.all(np.isfinite(K)):
+        raise ValueError(f'"K" has non-finite entries: {K.tolist()}')
+    if not (K[0, 0] > 0 and K[1, 1] > 0):
+        raise ValueError(f'"K" focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}')
+    if not np.array_equal(K[2], [0.0, 0.0, 1.0]) or K[1, 0] != 0:
+        raise ValueError(f'"K" must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (is it transposed?), got {K.tolist()}')
+    if K[0, 1] != 0:
+        raise ValueError(f'"K" has skew {K[0, 1]}: not supported')
+
+
+PRINCIPAL_POINT_MARGIN = 0.5
+"""The principal point may lie outside the image by at most this fraction of its width/height."""
+
+
+def check_principal_point(K: np.ndarray, width: int, height: int) -> None:
+    """Raise ValueError unless the principal point lies within the image grown by
+    PRINCIPAL_POINT_MARGIN on each side (a K written for another image size fails here)."""
+    m = PRINCIPAL_POINT_MARGIN
+    cx, cy = K[0, 2], K[1, 2]
+    if not (-m * width <= cx <= (1 + m) * width and -m * height <= cy <= (1 + m) * height):
+        raise ValueError(f"principal point ({cx}, {cy}) is far outside the {width}x{height} image "
+                         "(is K for another image size?)")
 
 
 def intrinsics(width: int, height: int, focal: float) -> np.ndarray:

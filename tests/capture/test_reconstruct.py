@@ -140,6 +140,29 @@ def test_bad_input_is_one_error_line_and_writes_nothing(tmp_path, capsys):
     assert capsys.readouterr().err.startswith("error: give the capture folder")
 
 
+def test_an_out_that_is_not_a_reconstruction_folder_is_refused_and_kept(tmp_path, capsys):
+    """Publishing replaces the whole output folder, so a file, or a folder holding anything a
+    reconstruction did not write, is refused before any work and left as it was."""
+    from pipeline.reconstruct import check_output_folder, run
+
+    capture = write_capture(tmp_path / "cap")
+    outputs = tmp_path / "outputs"
+    notes = tmp_path / "notes.txt"
+    notes.write_text("mine")
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "thesis.tex").write_text("mine")
+    (mine / "report.json").write_text("{}")
+    for out, message in ((notes, "is a file"), (mine, "holds thesis.tex, which a reconstruction did not write")):
+        assert run(compose_config([f"capture={capture}", f"out={out}", f"paths.outputs={outputs}"],
+                                  name="reconstruct")) == 2
+        assert f"error: out={out} {message}" in capsys.readouterr().err
+    assert notes.read_text() == "mine" and (mine / "thesis.tex").read_text() == "mine" and not outputs.exists()
+    (mine / "thesis.tex").unlink()
+    check_output_folder(mine)                 # an earlier reconstruction's files may be replaced
+    check_output_folder(tmp_path / "new")     # as may a missing folder
+
+
 @pytest.fixture(scope="module")
 def small_capture(tmp_path_factory) -> Path:
     """A small noisy capture (the default sensor) of an ellipsoid."""

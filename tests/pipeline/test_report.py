@@ -5,8 +5,12 @@ import csv
 import io
 
 import pandas as pd
+import pytest
+from omegaconf import OmegaConf
 
-from pipeline.report import caption, levels, rows_table, seeds_sentence, sweep_table, to_csv, write_all
+from pipeline.config import CONF_DIR
+from pipeline.report import (ablations, caption, levels, rows_table, seeds_sentence, sweep_table, table_experiment,
+                             to_csv, write_all)
 from tests.conftest import compose_config
 
 
@@ -119,3 +123,22 @@ def test_the_caption_reads_the_runs_the_table_shows():
     table = rows_table(newest_first, "metrics.stlpips_alex", spec)
     assert table["rows"][0]["cells"]["cd"].value == 2.0
     assert "ensemble of 4 samples" in ensemble_sentence(table["runs"]), "the older single-sample run is not shown"
+
+
+def test_a_table_reads_the_experiment_its_ablation_writes_to():
+    for name in ablations():
+        written = OmegaConf.load(CONF_DIR / "ablation" / f"{name}.yaml").tracking.experiment
+        assert table_experiment(compose_config([f"table={name}"], name="report")) == written
+    assert table_experiment(compose_config(["table=steps"], name="report")) == "ablation_steps"
+    assert table_experiment(compose_config(["table=table2", "experiment=mine"], name="report")) == "mine"
+    assert table_experiment(compose_config(["table=seeds", "experiment=obsguide"], name="report")) == "obsguide"
+
+
+def test_an_unknown_table_is_refused_listing_the_ablations():
+    with pytest.raises(SystemExit, match=r"unknown table 'nope': choose one of cooldown, .*table2_subvoxel.*experiment=<name>"):
+        table_experiment(compose_config(["table=nope"], name="report"))
+
+
+def test_the_subvoxel_table2_has_table2s_rows():
+    cfg = compose_config(name="report")
+    assert [r.id for r in cfg.tables.table2_subvoxel.rows] == [r.id for r in cfg.tables.table2.rows]

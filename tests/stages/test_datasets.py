@@ -194,3 +194,29 @@ print(obs.num_rays, rays.dropped_nonfinite, int(obs.hit_counts.sum()), resource.
     rays, dropped, hits, peak_mb = map(int, out.stdout.split())
     assert (rays, dropped, hits) == (9_999_000, 1000, 9_999_000)
     assert peak_mb < 3000
+
+
+def _make_meshes(out: Path):
+    import subprocess
+    import sys
+
+    from tests.conftest import REPO
+
+    return subprocess.run([sys.executable, "-m", "pipeline.make_meshes", f"out={out}"], cwd=REPO, capture_output=True,
+                          text=True, timeout=300)
+
+
+def test_make_meshes_writes_a_mesh_folder_and_nothing_else(tmp_path):
+    proc = _make_meshes(tmp_path / "unseen")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    specs = mesh_folder(tmp_path / "unseen")
+    assert len(specs) == 10 and len(list((tmp_path / "unseen").rglob("*"))) == 20   # no Hydra run folder
+    assert all(len(spec.load().faces) > 0 for spec in specs)
+    assert "dataset=mesh_folder" in proc.stdout
+
+
+def test_make_meshes_refuses_a_file_as_its_folder(tmp_path):
+    target = tmp_path / "a_file"
+    target.write_text("x")
+    proc = _make_meshes(target)
+    assert proc.returncode != 0 and f"out={target} is a file" in proc.stderr and target.read_text() == "x"
