@@ -39,6 +39,7 @@ class Experiment:
         self.objects: list[ObjectSpec] = instantiate(cfg.dataset, _convert_="all").load()
         spec = instantiate(cfg.backbone)
         spec.check()
+        spec.check_view_size(cfg.render.size)
         with open_dict(cfg):
             cfg.backbone.fingerprint = spec.weights_fingerprint()
         self._hash_observation_files()

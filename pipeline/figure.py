@@ -45,9 +45,28 @@ def _row(meshes: list, size: int) -> np.ndarray:
     return np.concatenate([render_views(_grey(m), [camera])[0] for m in meshes], axis=1)
 
 
+MIN_CELL = 32
+"""The smallest rendered cell in pixels that still shows a shape."""
+
+
+def check_figure(figure: DictConfig) -> None:
+    """Refuse, before any sampling, a figure that cannot be drawn or written: fewer than one
+    object, cells below MIN_CELL pixels, an ``out`` whose folder is a file."""
+    from pipeline.validate import ConfigError
+
+    for key, low in (("objects", 1), ("size", MIN_CELL)):
+        value = figure[key]
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ConfigError(f"figure.{key}={value!r}: must be an integer >= {low}")
+    blocking = next((p for p in Path(figure.out).parents if p.exists() and not p.is_dir()), None)
+    if blocking is not None:
+        raise ConfigError(f"figure.out={figure.out}: {blocking} is a file, not a folder")
+
+
 @hydra.main(config_path="../conf", config_name="figure", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     """Run (or reuse) the experiment on the first objects and draw ground truth | prior | method."""
+    check_figure(cfg.figure)
     with open_dict(cfg):
         cfg.dataset.num_objects = cfg.figure.objects
         cfg.summary.prior_baseline = True

@@ -20,7 +20,12 @@ MIN_INTEGERS = (("sampler.steps", 1), ("backbone.batch_size", 1), ("score.num_po
                 ("observability.num_views", 1), ("render.max_views", 1), ("render.pixel_stride", 1),
                 ("render.novel_views", 1), ("decode.upsample", 1), ("seed", 0), ("threads", 1),
                 ("guidance.fill_enclosure", 0), ("guidance.fill_min_views", 1),
-                ("backbone.energy_chunk", 0), ("sampler.checkpoints", 0), ("sampler.ensemble", 1))
+                ("backbone.energy_chunk", 0), ("sampler.checkpoints", 0), ("sampler.ensemble", 1),
+                ("render.size", 1), ("render.ring_views", 0), ("render.random_views", 0),
+                ("score.icp.rotation_starts", 1), ("score.icp.iterations", 0), ("score.icp.coarse_points", 3),
+                ("score.icp.refine_points", 3))
+CAMERA_OUTSIDE_CUBE = math.sqrt(3) / 2
+"""The cameras orbit the origin; beyond this distance every one lies outside the canonical cube."""
 NON_NEGATIVE = ("guidance.lambda_g", "guidance.lambda_f", "guidance.lambda_v", "sampler.cfg_strength",
                 "render.depth_noise", "guidance.posterior_max", "guidance.fill_hidden", "perceptual_reference_mb")
 
@@ -105,11 +110,30 @@ def validate(cfg: DictConfig) -> None:
     _require(0 <= lo <= hi <= 1, "sampler.cfg_interval", [lo, hi], "must be [lo, hi] with 0 <= lo <= hi <= 1")
     _require(cfg.observability.num_views <= cfg.render.max_views, "observability.num_views",
              cfg.observability.num_views, f"exceeds render.max_views={cfg.render.max_views}")
+    _render(cfg.render)
+    _require(cfg.score.icp.max_correspondence > 0, "score.icp.max_correspondence", cfg.score.icp.max_correspondence,
+             "must be a positive distance")
     _require(cfg.observations.source in OBSERVATION_SOURCES, "observations.source", cfg.observations.source,
              f"must be one of {OBSERVATION_SOURCES}")
     component(cfg, "method")
     component(cfg, "backbone")
     _energy_kernel(cfg.backbone.energy_kernel, cfg.backbone.device)
+
+
+def _render(r: DictConfig) -> None:
+    """The simulated cameras: a positive focal length, outside the object's cube, enough candidate
+    views for the most views an object is rendered from, elevations and angles that exist."""
+    for key in ("focal", "distance"):
+        _require(isinstance(r[key], (int, float)) and r[key] > 0, f"render.{key}", r[key], "must be a positive number")
+    _require(r.distance > CAMERA_OUTSIDE_CUBE, "render.distance", r.distance,
+             f"must exceed {CAMERA_OUTSIDE_CUBE:.3f} (half the cube's diagonal), or cameras lie inside the object's cube")
+    _require(r.ring_views + r.random_views >= r.max_views, "render.max_views", r.max_views,
+             f"exceeds the render.ring_views + render.random_views = {r.ring_views + r.random_views} candidate views")
+    for key in ("ring_elevation", "elevation_min", "elevation_max"):
+        _require(-90 <= r[key] <= 90, f"render.{key}", r[key], "must be an elevation in [-90, 90] degrees")
+    _require(r.elevation_min <= r.elevation_max, "render.elevation_min", r.elevation_min,
+             f"exceeds render.elevation_max={r.elevation_max}")
+    _require(0 <= r.novel_min_angle < 180, "render.novel_min_angle", r.novel_min_angle, "must be in [0, 180) degrees")
 
 
 def _energy_kernel(choice: str, device: str) -> None:

@@ -106,11 +106,30 @@ def test_unknown_group_option_fails():
                                           ("sampler.checkpoints=-1", "sampler.checkpoints"),
                                           ("sampler.ensemble=0", "sampler.ensemble"),
                                           ("sampler.ensemble=1.5", "sampler.ensemble"),
-                                          ("perceptual_reference_mb=-1", "perceptual_reference_mb")])
+                                          ("perceptual_reference_mb=-1", "perceptual_reference_mb"),
+                                          ("render.focal=0", "render.focal"), ("render.distance=-2", "render.distance"),
+                                          ("render.distance=0.5", "render.distance"),
+                                          ("render.size=0", "render.size"),
+                                          ("render.max_views=30", "render.max_views"),
+                                          ("render.elevation_min=70", "render.elevation_min"),
+                                          ("render.elevation_max=95", "render.elevation_max"),
+                                          ("render.novel_min_angle=180", "render.novel_min_angle"),
+                                          ("score.icp.rotation_starts=0", "score.icp.rotation_starts"),
+                                          ("score.icp.iterations=-1", "score.icp.iterations"),
+                                          ("score.icp.refine_points=2", "score.icp.refine_points"),
+                                          ("score.icp.max_correspondence=0", "score.icp.max_correspondence")])
 def test_bad_values_fail_naming_the_key(override, key):
     cfg = compose_config([override])
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
         validate(cfg)
+
+
+def test_a_view_size_the_tiny_backbone_cannot_pool_is_refused_before_any_work(tmp_path):
+    from pipeline.experiment import Experiment
+
+    with pytest.raises(ValueError, match=r"render\.size=96: must be a multiple of the tiny backbone's image size 64"):
+        Experiment(compose_config(["debug=default", "render.size=96", f"paths.outputs={tmp_path}"]), progress=False)
+    assert not (tmp_path / "cache").exists()
 
 
 def test_ablation_files_are_global_sweeps():

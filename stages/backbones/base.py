@@ -195,6 +195,11 @@ class BackboneSpec(ABC):
     def load(self) -> Backbone:
         """The loaded backbone, on ``device``."""
 
+    def check_view_size(self, size: int) -> None:
+        """Raise ValueError, naming ``render.size``, unless rendered views of ``size`` x ``size``
+        pixels can condition this backbone. Any size can by default (the GPU backbones crop and
+        resize their views)."""
+
     def check(self) -> None:
         """Raise a clear error naming the key or file when this machine cannot run the backbone."""
         if self.device.startswith("cuda") and not torch.cuda.is_available():

@@ -234,6 +234,13 @@ class TinySpec(BackboneSpec):
             raise ValueError(f"backbone.grid_resolution={self.grid_resolution} but the tiny weights at {self.path} "
                              f"decode to {cfg.grid}^3")
 
+    def check_view_size(self, size: int) -> None:
+        """The views are average-pooled to the model's image size, so theirs must be a multiple of it."""
+        image = weights_config(self.path).image
+        if size % image:
+            raise ValueError(f"render.size={size}: must be a multiple of the tiny backbone's image size {image} "
+                             "(views are average-pooled to it)")
+
     def load(self) -> TinyBackbone:
         """The loaded model."""
         return TinyBackbone.load(self.path, device=self.device, dtype=self.dtype, cpu_matmul=self.cpu_matmul)
