@@ -519,9 +519,29 @@ def to_markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def check_bench(bench: DictConfig) -> None:
+    """Refuse, before any measurement, settings the benchmark cannot run: batch sizes, rounds,
+    objects and steps below 1, a method without a config."""
+    from pipeline.validate import ConfigError
+
+    def positive_integer(key: str, value: object) -> None:
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ConfigError(f"bench.{key}={value!r}: must be an integer >= 1")
+
+    if not bench.batches:
+        raise ConfigError("bench.batches=[]: give at least one batch size")
+    for size in bench.batches:
+        positive_integer("batches", size)
+    for key in ("repeats", "objects", "method_steps"):
+        positive_integer(key, bench[key])
+    for name in bench.methods:
+        method_config(name, key="bench.methods")
+
+
 @hydra.main(config_path="../conf", config_name="bench", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     """Run every measurement and write the report."""
+    check_bench(cfg.bench)
     torch.set_num_threads(cfg.threads)
     experiment = Experiment(cfg, progress=False, graph=observation_graph())
     ex = experiment.executor

@@ -18,11 +18,12 @@ RENDER, NOVEL, OBSERVATIONS = "render_observations", "novel_views", "observation
 METHOD_PREFIX, BASELINE_PREFIX = "", "prior_"
 
 
-def method_config(name: str) -> DictConfig:
-    """A method's config as its group option file holds it (``conf/method/<name>.yaml``)."""
+def method_config(name: str, key: str = "summary.baseline") -> DictConfig:
+    """A method's config as its group option file holds it (``conf/method/<name>.yaml``); an
+    unknown name is refused naming ``key``, the config key that asked for it."""
     path = CONF_DIR / "method" / f"{name}.yaml"
     if not path.is_file():
-        raise ValueError(f"summary.baseline={name!r}: no method config {path}")
+        raise ValueError(f"{key}={name!r}: no method config {path}")
     return OmegaConf.load(path)
 
 

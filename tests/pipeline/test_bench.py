@@ -5,12 +5,13 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from pipeline.bench import (_gflop, cpu_description, cpu_line, cpu_model, default_run_line, energy_alone,
+from pipeline.bench import (_gflop, check_bench, cpu_description, cpu_line, cpu_model, default_run_line, energy_alone,
                             interleaved_medians, matmul_line, matmul_peak_gflop_per_s, timed_pipeline)
 from stages.backbones.base import bf16_supported
 from stages.backbones.tiny.model import Conv3d, dense, onednn_linear_available
 from stages.guidance.likelihoods import Rays, SubvoxelLikelihood
 from stages.guidance.ray_likelihood import BatchedRayObservations, ray_nll
+from tests.conftest import compose_config
 from tests.guidance.test_ray_likelihood import random_rays
 
 
@@ -104,3 +105,17 @@ def test_the_matmul_ceiling_is_the_faster_path_and_the_report_names_both():
     assert matmul_peak_gflop_per_s({"blas": 160.0, "onednn": None}) == 160.0
     assert "torch's BLAS 160 GFLOP/s, oneDNN 380 GFLOP/s" in matmul_line({"blas": 160.0, "onednn": 380.0})
     assert "oneDNN none in this torch build" in matmul_line({"blas": 160.0, "onednn": None})
+
+
+@pytest.mark.parametrize("override, message", [
+    ("bench.batches=[]", r"bench\.batches=\[\]: give at least one batch size"),
+    ("bench.batches=[1,0]", r"bench\.batches=0: must be an integer >= 1"),
+    ("bench.repeats=0", r"bench\.repeats=0: must be an integer >= 1"),
+    ("bench.objects=0", r"bench\.objects=0: must be an integer >= 1"),
+    ("bench.method_steps=2.5", r"bench\.method_steps=2\.5: must be an integer"),
+    ("bench.methods=[prior,nope]", r"bench\.methods='nope': no method config"),
+])
+def test_settings_the_benchmark_cannot_run_are_refused_naming_the_key(override, message):
+    with pytest.raises(ValueError, match=message):
+        check_bench(compose_config([override], name="bench").bench)
+    check_bench(compose_config([], name="bench").bench)
