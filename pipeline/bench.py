@@ -522,18 +522,14 @@ def to_markdown(result: dict) -> str:
 def check_bench(bench: DictConfig) -> None:
     """Refuse, before any measurement, settings the benchmark cannot run: batch sizes, rounds,
     objects and steps below 1, a method without a config."""
-    from pipeline.validate import ConfigError
-
-    def positive_integer(key: str, value: object) -> None:
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ConfigError(f"bench.{key}={value!r}: must be an integer >= 1")
+    from pipeline.validate import ConfigError, check_number
 
     if not bench.batches:
         raise ConfigError("bench.batches=[]: give at least one batch size")
     for size in bench.batches:
-        positive_integer("batches", size)
+        check_number("bench.batches", size, 1, integer=True)
     for key in ("repeats", "objects", "method_steps"):
-        positive_integer(key, bench[key])
+        check_number(f"bench.{key}", bench[key], 1, integer=True)
     for name in bench.methods:
         method_config(name, key="bench.methods")
 

@@ -52,12 +52,10 @@ MIN_CELL = 32
 def check_figure(figure: DictConfig) -> None:
     """Refuse, before any sampling, a figure that cannot be drawn or written: fewer than one
     object, cells below MIN_CELL pixels, an ``out`` whose folder is a file."""
-    from pipeline.validate import ConfigError
+    from pipeline.validate import ConfigError, check_number
 
     for key, low in (("objects", 1), ("size", MIN_CELL)):
-        value = figure[key]
-        if isinstance(value, bool) or not isinstance(value, int) or value < low:
-            raise ConfigError(f"figure.{key}={value!r}: must be an integer >= {low}")
+        check_number(f"figure.{key}", figure[key], low, integer=True)
     blocking = next((p for p in Path(figure.out).parents if p.exists() and not p.is_dir()), None)
     if blocking is not None:
         raise ConfigError(f"figure.out={figure.out}: {blocking} is a file, not a folder")

@@ -47,7 +47,12 @@ def _value(cfg: DictConfig, key: str) -> Any:
 
 
 def _number(cfg: DictConfig, key: str, minimum: float = 0.0, integer: bool = False) -> None:
-    value = _value(cfg, key)
+    check_number(key, _value(cfg, key), minimum, integer)
+
+
+def check_number(key: str, value: Any, minimum: float = 0.0, integer: bool = False) -> None:
+    """Raise ConfigError naming ``key`` unless ``value`` is a number (an integer when asked, never
+    a bool) of at least ``minimum``; for the entry points' own settings as for the run's."""
     kind = int if integer else (int, float)
     _require(isinstance(value, kind) and not isinstance(value, bool), key, value,
              f"must be {'an integer' if integer else 'a number'}")

@@ -109,9 +109,9 @@ def test_the_matmul_ceiling_is_the_faster_path_and_the_report_names_both():
 
 @pytest.mark.parametrize("override, message", [
     ("bench.batches=[]", r"bench\.batches=\[\]: give at least one batch size"),
-    ("bench.batches=[1,0]", r"bench\.batches=0: must be an integer >= 1"),
-    ("bench.repeats=0", r"bench\.repeats=0: must be an integer >= 1"),
-    ("bench.objects=0", r"bench\.objects=0: must be an integer >= 1"),
+    ("bench.batches=[1,0]", r"bench\.batches=0: must be >= 1"),
+    ("bench.repeats=0", r"bench\.repeats=0: must be >= 1"),
+    ("bench.objects=0", r"bench\.objects=0: must be >= 1"),
     ("bench.method_steps=2.5", r"bench\.method_steps=2\.5: must be an integer"),
     ("bench.methods=[prior,nope]", r"bench\.methods='nope': no method config"),
 ])

@@ -9,8 +9,8 @@ from tests.conftest import compose_config
 
 
 @pytest.mark.parametrize("override, message", [
-    ("figure.objects=0", r"figure\.objects=0: must be an integer >= 1"),
-    ("figure.size=0", r"figure\.size=0: must be an integer >= 32"),
+    ("figure.objects=0", r"figure\.objects=0: must be >= 1"),
+    ("figure.size=0", r"figure\.size=0: must be >= 32"),
     ("figure.size=1.5", r"figure\.size=1\.5: must be an integer"),
 ])
 def test_a_figure_that_cannot_be_drawn_is_refused_naming_the_key(override, message):
