@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -36,6 +37,7 @@ from pipeline import config as _config  # noqa: F401  (registers ${repo_root:})
 from pipeline.cache import write_report
 from pipeline.capture_graph import RESULT, capture_graph
 from pipeline.experiment import Experiment
+from pipeline.validate import check_number
 from stages.capture.io import GROUND_TRUTH_FILE, read_ground_truth
 from stages.capture.report import chamfer_to_truth
 from stages.capture.simulate import CaptureSettings, settings_from_config, simulate_capture
@@ -134,6 +136,19 @@ def to_markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _settings(b: DictConfig) -> CaptureSettings:
+    """The simulator's settings of the benchmark; its own bad values end the run naming the key
+    (exit 2) before any capture is simulated."""
+    try:
+        check_number("bench.seed", b.seed, 0, integer=True)
+        check_number("bench.num_points", b.num_points, 1, integer=True)
+        return settings_from_config(OmegaConf.to_container(b.capture, resolve=True))
+    except ValueError as exc:
+        message = str(exc) if str(exc).startswith("bench.") else f"bench.capture: {exc}"
+        print(f"error: {message}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
 @hydra.main(config_path="../conf", config_name="capture_bench", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     """Simulate, reconstruct, score, write and print."""
@@ -142,7 +157,7 @@ def main(cfg: DictConfig) -> None:
     if not cfg.summary.prior_baseline:
         raise SystemExit("error: the capture benchmark compares with the prior's branch: keep summary.prior_baseline=true")
     root = Path(b.captures)
-    settings = settings_from_config(OmegaConf.to_container(b.capture, resolve=True))
+    settings = _settings(b)
     simulate_all(list(b.meshes), root, settings, int(b.seed))
     start = time.perf_counter()
     experiment = Experiment(cfg, graph=capture_graph(cfg))

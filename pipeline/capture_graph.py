@@ -17,6 +17,7 @@ from omegaconf import DictConfig
 
 from pipeline.executor import Graph, Node
 from pipeline.graph import BASELINE_PREFIX, METHOD_PREFIX, method_config
+from pipeline.validate import check_number
 from stages import capture_observations, capture_result, decode, observe, sample
 
 OBSERVE, RESULT = "capture_observations", "capture_result"
@@ -70,6 +71,7 @@ def capture_graph(cfg: DictConfig) -> Graph:
     rounds = int(cfg.captures.refine_rounds)
     if rounds < 0:
         raise ValueError(f"captures.refine_rounds={rounds}: must be >= 0")
+    check_number("captures.depth_fit", cfg.captures.depth_fit, 0.0)  # below 0 the fit's range is reversed
     limit = view_limit(cfg)
     nodes, views = views_nodes(OBSERVE, capture_observations, {}, limit, limit), OBSERVE
     for k in range(rounds):

@@ -74,12 +74,13 @@ def finite_floats(node: Any, prefix: str = "") -> None:
 
 
 def component(cfg: DictConfig, key: str) -> Any:
-    """Build the component configured at ``key`` (``_target_``), its own checks naming the key."""
+    """Build the component configured at ``key`` (``_target_``), its own checks naming the key
+    (a message that already starts with it, e.g. ``dataset.up=...``, is not prefixed again)."""
     try:
         return instantiate(_value(cfg, key))
     except InstantiationException as exc:
-        cause = exc.__cause__ or exc
-        raise ConfigError(f"{key}: {cause}") from exc
+        message = str(exc.__cause__ or exc)
+        raise ConfigError(message if message.startswith(f"{key}.") else f"{key}: {message}") from exc
 
 
 def _named(cfg: DictConfig, choice: str, table: str) -> Any:
@@ -120,6 +121,7 @@ def validate(cfg: DictConfig) -> None:
              "must be a positive distance")
     _require(cfg.observations.source in OBSERVATION_SOURCES, "observations.source", cfg.observations.source,
              f"must be one of {OBSERVATION_SOURCES}")
+    component(cfg, "dataset")
     component(cfg, "method")
     component(cfg, "backbone")
     _energy_kernel(cfg.backbone.energy_kernel, cfg.backbone.device)

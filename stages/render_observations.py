@@ -21,7 +21,7 @@ from stages.seeding import object_rng
 
 STAGE = Stage(
     name="render_observations", version=5,
-    reads=("dataset.name", "dataset.base_seed", "dataset.mesh_resolution", "dataset.extent", "render.size",
+    reads=("dataset.name", "dataset.base_seed", "dataset.mesh_resolution", "dataset.extent", "dataset.up", "render.size",
            "render.focal", "render.distance", "render.ring_views", "render.ring_elevation", "render.random_views",
            "render.elevation_min", "render.elevation_max", "render.max_views", "seed"),
     writes=("gt.glb", "views.npz", "cameras.json", "contact_sheet.png"),

@@ -117,7 +117,11 @@ def test_unknown_group_option_fails():
                                           ("score.icp.rotation_starts=0", "score.icp.rotation_starts"),
                                           ("score.icp.iterations=-1", "score.icp.iterations"),
                                           ("score.icp.refine_points=2", "score.icp.refine_points"),
-                                          ("score.icp.max_correspondence=0", "score.icp.max_correspondence")])
+                                          ("score.icp.max_correspondence=0", "score.icp.max_correspondence"),
+                                          ("dataset.up=+y", "dataset.up"), ("dataset.extent=1.5", "dataset.extent"),
+                                          ("dataset.extent=0", "dataset.extent"),
+                                          ("dataset.base_seed=-1000", "dataset.base_seed"),
+                                          ("dataset.mesh_resolution=0", "dataset.mesh_resolution")])
 def test_bad_values_fail_naming_the_key(override, key):
     cfg = compose_config([override])
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):

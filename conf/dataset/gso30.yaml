@@ -7,3 +7,4 @@ base_seed: 0
 mesh_resolution: 0    # unused (real meshes)
 extent: 0.9
 objects: null
+up: auto              # up axis of the files (auto: +y for glTF, +z otherwise; or +x -x +y -y +z -z)

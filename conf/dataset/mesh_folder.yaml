@@ -8,3 +8,5 @@ base_seed: 0
 mesh_resolution: 0
 extent: 0.9
 objects: null
+up: auto              # up axis of the files, turned to the canonical +z: auto (+y for .glb/.gltf,
+                      # whose specification is y up; +z for obj/ply/stl/off) or +x -x +y -y +z -z

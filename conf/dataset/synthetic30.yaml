@@ -7,3 +7,4 @@ base_seed: 0          # seed stream: 0 the evaluation objects, 1 the validation 
 mesh_resolution: 96   # marching-cubes resolution of the ground-truth meshes
 extent: 0.9           # largest bounding-box side in the canonical cube [-0.5, 0.5]^3
 objects: null         # optional list of object ids to keep
+up: auto              # generated z up (only auto or +z)

@@ -3,9 +3,10 @@
 `simulate_capture` writes the capture folder `stages.capture.io` reads (rgb.png, mask.png,
 depth.npy or depth.png, camera.json) plus `ground_truth.json` and `ground_truth.ply`:
 
-- ground_truth.json: mesh (the source file, or null for an in-memory mesh), mesh_in_camera
-  ("ground_truth.ply"), object_to_camera (the 4x4 similarity p_cam = s R p_can + t from the
-  canonical cube [-0.5, 0.5]^3 of `normalize_to_canonical(load_mesh(mesh), extent)` to the
+- ground_truth.json: mesh (the source file, or null for an in-memory mesh), mesh_up (the file's
+  up axis, turned to +z), mesh_in_camera ("ground_truth.ply"), object_to_camera (the 4x4
+  similarity p_cam = s R p_can + t from the canonical cube [-0.5, 0.5]^3 of
+  `normalize_to_canonical(to_z_up(load_mesh(mesh), mesh_up), extent)` to the
   camera frame in metres), scale (s), size_m (the object's largest bounding-box side), pose
   (distance, elevation, yaw, tilt, roll, offset, up), settings (every setting, the sensor's
   included), seed, attempts (placements tried) and sensor_dropped (pixels each rule removed).
@@ -72,7 +73,7 @@ from scipy.spatial.transform import Rotation
 from stages.atomic import atomic_write_bytes, atomic_write_json, fsync_dir
 from stages.capture.io import CAMERA_FILE, DEPTH_NPY, DEPTH_PNG, GROUND_TRUTH_FILE, MASK_FILE, RGB_FILE
 from stages.capture.multiview import VIEWS_DIR
-from stages.datasets.meshing import load_mesh, normalize_to_canonical
+from stages.datasets.meshing import check_up, file_up, load_mesh, normalize_to_canonical, to_z_up
 from stages.rendering.cameras import Camera, look_at
 
 GROUND_TRUTH_MESH = "ground_truth.ply"
@@ -92,6 +93,13 @@ def _check_pair(name: str, pair: tuple[float, float], low: float) -> None:
     """A (lo, hi) range with low <= lo <= hi."""
     if len(pair) != 2 or not low <= pair[0] <= pair[1]:
         raise ValueError(f"{name} must be (lo, hi) with {low} <= lo <= hi, got {pair}")
+
+
+def _check_within(name: str, value: float, low: float, high: float, low_open: bool = False) -> None:
+    """A setting in [low, high] (in (low, high] when low_open): an angle past its quarter or half
+    turn, a negative margin or jitter, means nothing the simulator can draw."""
+    if not ((low < value) if low_open else (low <= value)) or not value <= high:
+        raise ValueError(f"{name} must be in {'(' if low_open else '['}{low}, {high}], got {value}")
 
 
 @dataclass(frozen=True)
@@ -140,6 +148,7 @@ class SensorModel:
             raise ValueError("sensor.sigma_base, sigma_quadratic and holes_mean must be >= 0")
         _check_pair("sensor.hole_radius_px", self.hole_radius_px, 0.0)
         _check_pair("sensor.depth_range", self.depth_range, 0.0)
+        _check_within("sensor.max_incidence_deg", self.max_incidence_deg, 0.0, 90.0, low_open=True)
 
     def sigma(self, z: np.ndarray) -> np.ndarray:
         """Standard deviation (m) of the z noise at depth z."""
@@ -213,6 +222,29 @@ class CaptureSettings:
                              f"{self.azimuth_jitter_deg}")
         for name in ("size_range", "distance_range", "fill_range", "elevation_range_deg"):
             _check_pair(name, getattr(self, name), 1e-9 if name != "elevation_range_deg" else -90.0)
+        self._check_placement_limits()
+        self._check_image()
+
+    def _check_placement_limits(self) -> None:
+        """Tilt and roll angles that exist, a non-negative jitter and margin, one pixel at least."""
+        _check_within("extent", self.extent, 0.0, 1.0, low_open=True)
+        _check_within("max_tilt_deg", self.max_tilt_deg, 0.0, 90.0)
+        _check_within("max_roll_deg", self.max_roll_deg, 0.0, 180.0)
+        _check_within("center_jitter", self.center_jitter, 0.0, 1.0)
+        _check_within("margin_px", self.margin_px, 0, min(self.width, self.height) // 2 - 1)
+        _check_within("min_pixels", self.min_pixels, 1, self.width * self.height)
+
+    def _check_image(self) -> None:
+        """A principal point inside the image and an RGB background in [0, 1]."""
+        if self.principal_point is not None:
+            if len(self.principal_point) != 2:
+                raise ValueError(f"principal_point must be [cx, cy] in px, got {self.principal_point}")
+            _check_within("principal_point[0]", self.principal_point[0], 0.0, float(self.width))
+            _check_within("principal_point[1]", self.principal_point[1], 0.0, float(self.height))
+        if len(self.background) != 3:
+            raise ValueError(f"background must be 3 numbers (RGB in [0, 1]), got {self.background}")
+        for channel in self.background:
+            _check_within("background", channel, 0.0, 1.0)
 
     @property
     def K(self) -> np.ndarray:
@@ -612,10 +644,10 @@ def _camera_json(shot: _Shot, view: _View, settings: CaptureSettings) -> dict:
     return data
 
 
-def _ground_truth_json(shot: _Shot, settings: CaptureSettings, seed: int, source: str | None) -> dict:
+def _ground_truth_json(shot: _Shot, settings: CaptureSettings, seed: int, source: str | None, up: str) -> dict:
     """The ground_truth.json content (with several views: the world pose and each view's)."""
     p, first = shot.placement, shot.views[0]
-    data = {"mesh": source, "mesh_in_camera": GROUND_TRUTH_MESH, "object_to_camera": first.object_to_camera.tolist(),
+    data = {"mesh": source, "mesh_up": up, "mesh_in_camera": GROUND_TRUTH_MESH, "object_to_camera": first.object_to_camera.tolist(),
             "scale": p.scale, "size_m": p.size_m, "extent": settings.extent, "pose": p.to_json(),
             "settings": json.loads(json.dumps(dataclasses.asdict(settings))), "seed": seed, "attempts": shot.attempt,
             "sensor_dropped": first.sensor.dropped}
@@ -644,7 +676,7 @@ def _write_view(folder: Path, shot: _Shot, view: _View, rgb: np.ndarray, setting
 
 
 def _write_capture(folder: Path, shot: _Shot, photos: list[np.ndarray], settings: CaptureSettings, seed: int,
-                   source: str | None) -> None:
+                   source: str | None, up: str) -> None:
     """Every file of the capture folder: one view's files, or views/view<k>/ for several; the
     ground truth (its mesh in the camera frame, or in the world frame with several views)."""
     if shot.object_to_world is None:
@@ -656,25 +688,31 @@ def _write_capture(folder: Path, shot: _Shot, photos: list[np.ndarray], settings
         mesh = shot.views[0].mesh.copy().apply_transform(shot.views[0].cam_to_world)
     geometry = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
     atomic_write_bytes(folder / GROUND_TRUTH_MESH, geometry.export(file_type="ply"))
-    atomic_write_json(folder / GROUND_TRUTH_FILE, _ground_truth_json(shot, settings, seed, source))
+    atomic_write_json(folder / GROUND_TRUTH_FILE, _ground_truth_json(shot, settings, seed, source, up))
 
 
 def simulate_capture(mesh: str | Path | trimesh.Trimesh, out_dir: str | Path,
-                     settings: CaptureSettings = CaptureSettings(), seed: int = 0, overwrite: bool = False) -> Path:
+                     settings: CaptureSettings = CaptureSettings(), seed: int = 0, overwrite: bool = False,
+                     up: str = "auto") -> Path:
     """Write a simulated capture of `mesh` (a file or a Trimesh) to out_dir; return out_dir.
 
-    The mesh is normalised with `normalize_to_canonical(mesh, settings.extent)` first. Raises
-    CaptureExistsError for a non-empty out_dir unless overwrite, PlacementError when no
-    placement frames the object, MeshError for an unusable mesh file.
+    The mesh is turned so that its up axis (``up``; ``auto``: ``file_up``'s rule for a file, +z
+    for a Trimesh) points against gravity, then normalised with `normalize_to_canonical(mesh,
+    settings.extent)`. Raises CaptureExistsError for a non-empty out_dir unless overwrite,
+    PlacementError when no placement frames the object, MeshError for an unusable mesh file,
+    ValueError for an unknown ``up``.
     """
     out_dir = Path(out_dir)
+    check_up(up)
     _check_target(out_dir, overwrite)
-    source = None if isinstance(mesh, trimesh.Trimesh) else str(Path(mesh).resolve())
-    loaded = mesh if isinstance(mesh, trimesh.Trimesh) else load_mesh(mesh)
-    shot = _shoot(normalize_to_canonical(loaded, settings.extent), settings, seed)
+    in_memory = isinstance(mesh, trimesh.Trimesh)
+    source = None if in_memory else str(Path(mesh).resolve())
+    axis = ("+z" if up == "auto" else up) if in_memory else file_up(mesh, up)
+    upright = to_z_up(mesh if in_memory else load_mesh(mesh), axis)
+    shot = _shoot(normalize_to_canonical(upright, settings.extent), settings, seed)
     photos = [_photo(view, settings) for view in shot.views]
     with _staged_folder(out_dir, overwrite) as tmp:
-        _write_capture(tmp, shot, photos, settings, seed, source)
+        _write_capture(tmp, shot, photos, settings, seed, source, axis)
     return out_dir
 
 
@@ -683,8 +721,18 @@ def _tuples(value: object) -> object:
     return tuple(_tuples(v) for v in value) if isinstance(value, list) else value
 
 
+def _known(cls: type, config: Mapping, prefix: str) -> dict:
+    """The mapping's values as ``cls``'s fields (lists as tuples); ValueError naming unknown keys."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(config) - names)
+    if unknown:
+        raise ValueError(f"unknown setting(s) {[prefix + k for k in unknown]}; known: {sorted(names)}")
+    return {k: _tuples(v) for k, v in config.items()}
+
+
 def settings_from_config(config: Mapping) -> CaptureSettings:
-    """CaptureSettings from a plain mapping (e.g. the resolved `capture` group of the config)."""
-    values = {k: _tuples(v) for k, v in config.items() if k != "sensor"}
-    sensor = SensorModel(**{k: _tuples(v) for k, v in dict(config.get("sensor") or {}).items()})
+    """CaptureSettings from a plain mapping (e.g. the resolved `capture` group of the config);
+    ValueError for an unknown key or a bad value, naming it."""
+    values = _known(CaptureSettings, {k: v for k, v in config.items() if k != "sensor"}, "")
+    sensor = SensorModel(**_known(SensorModel, dict(config.get("sensor") or {}), "sensor."))
     return CaptureSettings(**values, sensor=sensor)

@@ -64,7 +64,8 @@ def capture_spec(folder: Path) -> ObjectSpec:
 class Captures(Dataset):
     """A capture folder, or a folder of capture folders (module docstring).
 
-    Fields: those of :class:`Dataset` (``mesh_resolution`` and ``base_seed`` unused), and
+    Fields: those of :class:`Dataset` (``mesh_resolution``, ``base_seed`` and ``up`` unused: a capture
+    gives gravity in its camera.json), and
         graph: the stage graph these objects run through ("capture").
     """
 

@@ -18,7 +18,7 @@ from typing import Callable
 
 import trimesh
 
-from stages.datasets.meshing import MESH_SUFFIXES, MeshError, load_mesh, normalize_to_canonical
+from stages.datasets.meshing import MESH_SUFFIXES, MeshError, check_up, file_up, load_mesh, normalize_to_canonical, to_z_up
 from stages.datasets.synthetic import kind_for, object_seed, synthetic_object
 
 GSO30_NAMES = ("alarm", "backpack", "bell", "blocks", "chicken", "cream", "elephant", "grandfather",
@@ -69,27 +69,32 @@ def synthetic30(num_objects: int = 30, base_seed: int = 0, mesh_resolution: int 
     return specs
 
 
-def _folder_object(oid: str, mesh_path: Path, extent: float) -> ObjectSpec:
+def _folder_object(oid: str, mesh_path: Path, extent: float, up: str) -> ObjectSpec:
     siblings = [p for p in mesh_path.parent.rglob("*") if p.is_file() and p.suffix.lower() in (".mtl", ".png", ".jpg")]
     load_mesh(mesh_path)
-    return ObjectSpec(oid, _file_fingerprint([mesh_path, *siblings]) + f"{extent}",
-                      lambda: normalize_to_canonical(load_mesh(mesh_path), extent))
+    axis = file_up(mesh_path, up)
+    return ObjectSpec(oid, _file_fingerprint([mesh_path, *siblings]) + f"{extent}{axis}",
+                      lambda: normalize_to_canonical(to_z_up(load_mesh(mesh_path), axis), extent))
 
 
-def gso30(root: str | Path, extent: float = 0.9, names: tuple[str, ...] = GSO30_NAMES) -> list[ObjectSpec]:
-    """GSO objects in their on-disk format: <root>/<name>/meshes/model.obj (z up, metres)."""
+def gso30(root: str | Path, extent: float = 0.9, names: tuple[str, ...] = GSO30_NAMES,
+          up: str = "auto") -> list[ObjectSpec]:
+    """GSO objects in their on-disk format: <root>/<name>/meshes/model.obj (z up, metres); ``up``
+    as in :func:`mesh_folder`."""
     root = _existing_dir(root)
     specs = []
     for name in names:
         mesh_path = root / name / "meshes" / "model.obj"
         if not mesh_path.is_file():
             raise MeshError(f"GSO object {name!r}: {mesh_path} not found")
-        specs.append(_folder_object(name, mesh_path, extent))
+        specs.append(_folder_object(name, mesh_path, extent, up))
     return specs
 
 
-def mesh_folder(root: str | Path, extent: float = 0.9) -> list[ObjectSpec]:
-    """Every sub-folder of ``root`` holding exactly one mesh file is an object."""
+def mesh_folder(root: str | Path, extent: float = 0.9, up: str = "auto") -> list[ObjectSpec]:
+    """Every sub-folder of ``root`` holding exactly one mesh file is an object, turned so that the
+    file's up axis (``up``, or under ``auto`` +y for glTF and +z otherwise: ``file_up``) is the
+    canonical +z."""
     root = _existing_dir(root)
     specs = []
     for sub in sorted(p for p in root.iterdir() if p.is_dir()):
@@ -98,7 +103,7 @@ def mesh_folder(root: str | Path, extent: float = 0.9) -> list[ObjectSpec]:
             continue
         if len(meshes) > 1:
             raise MeshError(f"object folder {sub} holds {len(meshes)} mesh files ({', '.join(m.name for m in meshes)}); expected one")
-        specs.append(_folder_object(sub.name, meshes[0], extent))
+        specs.append(_folder_object(sub.name, meshes[0], extent, up))
     if not specs:
         raise MeshError(f"no object folders with a mesh file ({', '.join(MESH_SUFFIXES)}) under {root}")
     return specs
@@ -125,6 +130,8 @@ class Dataset(ABC):
         mesh_resolution: marching-cubes resolution of generated meshes.
         extent: largest bounding-box side of every object in the canonical cube.
         objects: optional list of object ids to keep.
+        up: the up axis of mesh files read from disk (UP_AXES; ``auto``: +y for glTF, +z otherwise);
+            they are turned so that it becomes the canonical +z. Generated objects are z up.
     """
 
     name: str
@@ -134,6 +141,13 @@ class Dataset(ABC):
     mesh_resolution: int = 96
     extent: float = 0.9
     objects: list[str] | None = None
+    up: str = "auto"
+
+    def __post_init__(self) -> None:
+        check_up(self.up, "dataset.up")
+        if not 0 < self.extent <= 1:
+            raise ValueError(f"dataset.extent={self.extent!r}: must be in (0, 1], an object's largest side in the "
+                             "canonical cube [-0.5, 0.5]^3 (beyond 1 it leaves the grid)")
 
     @abstractmethod
     def all_objects(self) -> list[ObjectSpec]:
@@ -156,6 +170,15 @@ class Dataset(ABC):
         return specs
 
 
+MIN_MESH_RESOLUTION = 8
+"""The coarsest marching-cubes grid (cells along the largest side) accepted; objects with thin
+parts need more, and ``mesh_from_parts`` says so."""
+
+
+def _is_integer(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
 @dataclass
 class Synthetic30(Dataset):
     """The embedded benchmark: 30 procedural household objects (generated, deterministic).
@@ -164,6 +187,18 @@ class Synthetic30(Dataset):
     """
 
     name: str = "synthetic30"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.up not in ("auto", "+z"):
+            raise ValueError(f"dataset.up={self.up!r}: synthetic30's objects are generated z up; "
+                             "dataset.up applies to mesh files (dataset=mesh_folder or gso30)")
+        if not _is_integer(self.base_seed) or self.base_seed < 0:
+            raise ValueError(f"dataset.base_seed={self.base_seed!r}: must be an integer >= 0 (0: the evaluation "
+                             "objects, 1: validation; below 0 the seeds would reach the training objects')")
+        if not _is_integer(self.mesh_resolution) or self.mesh_resolution < MIN_MESH_RESOLUTION:
+            raise ValueError(f"dataset.mesh_resolution={self.mesh_resolution!r}: must be an integer >= "
+                             f"{MIN_MESH_RESOLUTION} (marching-cubes cells along an object's largest side)")
 
     def all_objects(self) -> list[ObjectSpec]:
         """The 30 objects of the seed stream ``base_seed``."""
@@ -181,7 +216,7 @@ class GSO30(Dataset):
 
     def all_objects(self) -> list[ObjectSpec]:
         """The 30 GSO objects under ``root``."""
-        return gso30(self.root, self.extent)
+        return gso30(self.root, self.extent, up=self.up)
 
 
 @dataclass
@@ -195,4 +230,4 @@ class MeshFolder(Dataset):
 
     def all_objects(self) -> list[ObjectSpec]:
         """The objects under ``root``, in folder-name order."""
-        return mesh_folder(self.root, self.extent)
+        return mesh_folder(self.root, self.extent, self.up)

@@ -13,6 +13,18 @@ import trimesh
 from scipy import ndimage
 
 MESH_SUFFIXES = (".obj", ".glb", ".gltf", ".ply", ".stl", ".off")
+UP_AXES = ("auto", "+z", "-z", "+y", "-y", "+x", "-x")
+"""How a mesh file's up axis is given: ``auto`` (+y for glTF files, which their specification
+fixes, +z for every other format, which has no convention) or the axis itself."""
+Y_UP_SUFFIXES = (".glb", ".gltf")
+_TO_Z_UP = {
+    "+z": ((1, 0, 0), (0, 1, 0), (0, 0, 1)),
+    "-z": ((1, 0, 0), (0, -1, 0), (0, 0, -1)),
+    "+y": ((1, 0, 0), (0, 0, -1), (0, 1, 0)),  # glTF's front (+z) becomes -y, as Blender imports it
+    "-y": ((1, 0, 0), (0, 0, 1), (0, -1, 0)),
+    "+x": ((0, 0, -1), (0, 1, 0), (1, 0, 0)),
+    "-x": ((0, 0, 1), (0, 1, 0), (-1, 0, 0)),
+}
 
 
 class MeshError(ValueError):
@@ -58,6 +70,33 @@ def clean_mesh(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     out.update_faces(out.unique_faces() & out.nondegenerate_faces())
     out.remove_unreferenced_vertices()
     return out
+
+
+def check_up(up: str, key: str = "up") -> None:
+    """Raise ValueError naming ``key`` unless ``up`` is one of UP_AXES."""
+    if up not in UP_AXES:
+        raise ValueError(f"{key}={up!r}: must be one of {UP_AXES} (the axis that points up in the mesh files)")
+
+
+def file_up(path: str | Path, up: str = "auto") -> str:
+    """The up axis of the mesh file at ``path``: ``up`` itself, or under ``auto`` +y for glTF
+    (.glb, .gltf: their specification is y up, as Blender and Objaverse write them) and +z for
+    every other format (GSO's OBJ files are z up)."""
+    check_up(up)
+    if up != "auto":
+        return up
+    return "+y" if Path(path).suffix.lower() in Y_UP_SUFFIXES else "+z"
+
+
+def to_z_up(mesh: trimesh.Trimesh, up: str) -> trimesh.Trimesh:
+    """A copy of ``mesh`` turned by the proper rotation that takes its ``up`` axis (+x ... -z) to
+    +z, the canonical frame's up (facts.md); +z returns an unturned copy."""
+    check_up(up)
+    if up == "auto":
+        raise ValueError("to_z_up needs the file's axis: resolve 'auto' with file_up first")
+    transform = np.eye(4)
+    transform[:3, :3] = _TO_Z_UP[up]
+    return mesh.copy().apply_transform(transform)
 
 
 def normalize_to_canonical(mesh: trimesh.Trimesh, extent: float = 0.9) -> trimesh.Trimesh:

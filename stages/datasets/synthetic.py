@@ -60,7 +60,8 @@ def mesh_from_parts(parts: list[Part], resolution: int = 96, extent: float = 0.9
     d, _ = union_sdf(parts, grid)
     volume = d.reshape(len(axes[0]), len(axes[1]), len(axes[2]))
     if volume.min() >= 0:
-        raise ValueError("procedural object has no interior")
+        raise ValueError(f"procedural object has no interior on a grid of {resolution} cells along its largest side: "
+                         "a part is thinner than a cell (raise dataset.mesh_resolution)")
     verts, faces, _, _ = measure.marching_cubes(volume, level=0.0, spacing=(pitch,) * 3)
     verts = verts + np.array([a[0] for a in axes])
     _, nearest = union_sdf(parts, verts)

@@ -110,6 +110,8 @@ def test_capture_graph_rounds_and_prior_branch(tmp_path):
     assert all(n.replace["observability.num_views"] == 2 for n in limited.nodes)
     with pytest.raises(ValueError, match="captures.max_views=0"):
         capture_graph(compose_config(base + ["captures.max_views=0"]))
+    with pytest.raises(ValueError, match=r"captures\.depth_fit=-0\.5: must be >= 0"):
+        capture_graph(compose_config(base + ["captures.depth_fit=-0.5"]))
     solo = capture_graph(compose_config(base + ["summary.prior_baseline=false"]))
     assert list(solo.results) == [""]
 

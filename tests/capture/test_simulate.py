@@ -66,6 +66,20 @@ def test_ground_truth_mesh_is_the_canonical_mesh_placed(noisy):
     assert np.linalg.det(truth.object_to_camera[:3, :3]) == pytest.approx(truth.scale ** 3)
 
 
+def test_a_gltf_file_stands_on_its_y_axis(tmp_path):
+    """glTF is y up: the box written as Blender writes it is placed as the z-up box is."""
+    path = tmp_path / "box.glb"
+    BOX.copy().apply_transform(np.array([[1, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0], [0, 0, 0, 1]], float)).export(path)
+    truth = read_ground_truth(simulate_capture(path, tmp_path / "capture", small_settings(), seed=3))
+    placed = trimesh.load(truth.mesh_path, process=False)
+    expected = normalize_to_canonical(BOX, 0.9).vertices @ truth.object_to_camera[:3, :3].T + truth.object_to_camera[:3, 3]
+    assert truth.info["mesh_up"] == "+y"
+    np.testing.assert_allclose(np.sort(placed.vertices, axis=0), np.sort(expected, axis=0), atol=1e-6)
+    with pytest.raises(ValueError, match=r"up='y': must be one of"):
+        simulate_capture(path, tmp_path / "refused", small_settings(), up="y")
+    assert not (tmp_path / "refused").exists()
+
+
 @pytest.mark.parametrize("quantization, bound", [("none", 2e-4), ("metric", 0.5e-3 * 1.05 + 2e-4)])
 def test_noiseless_points_lie_on_the_ground_truth_mesh(tmp_path, quantization, bound):
     sensor = SensorModel(sigma_base=0.0, sigma_quadratic=0.0, quantization=quantization, holes_mean=0.0)
@@ -195,6 +209,31 @@ def test_a_non_empty_folder_is_refused_unless_overwrite(tmp_path):
 def test_an_empty_folder_is_filled(tmp_path):
     (tmp_path / "box").mkdir()
     assert read_capture(simulate_capture(BOX, tmp_path / "box", small_settings())).depth.size > 0
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(max_tilt_deg=200.0), r"max_tilt_deg must be in \[0.0, 90.0\], got 200"),
+    (dict(max_roll_deg=-3.0), r"max_roll_deg must be in \[0.0, 180.0\]"),
+    (dict(center_jitter=-1.0), r"center_jitter must be in \[0.0, 1.0\]"),
+    (dict(margin_px=-5), r"margin_px must be in \[0, 31\]"),
+    (dict(min_pixels=0), r"min_pixels must be in \[1, 5120\]"),
+    (dict(extent=1.5), r"extent must be in \(0.0, 1.0\]"),
+    (dict(principal_point=(1000.0, 10.0)), r"principal_point\[0\] must be in \[0.0, 80.0\]"),
+    (dict(principal_point=(10.0,)), r"principal_point must be \[cx, cy\]"),
+    (dict(background=(2.0, 0.0, 0.0)), r"background must be in \[0.0, 1.0\], got 2"),
+    (dict(background=(1.0, 1.0)), r"background must be 3 numbers"),
+    (dict(sensor=dict(max_incidence_deg=0.0)), r"sensor\.max_incidence_deg must be in \(0.0, 90.0\]"),
+])
+def test_settings_that_cannot_be_drawn_are_refused_naming_the_field(change, message):
+    with pytest.raises(ValueError, match=message):
+        small_settings(**{k: SensorModel(**v) if k == "sensor" else v for k, v in change.items()})
+
+
+def test_unknown_settings_are_refused_naming_them():
+    with pytest.raises(ValueError, match=r"unknown setting\(s\) \['sensor\.noise'\]"):
+        settings_from_config({"width": 80, "sensor": {"noise": 1.0}})
+    with pytest.raises(ValueError, match=r"unknown setting\(s\) \['colour'\]"):
+        settings_from_config({"colour": 1})
 
 
 def test_config_defaults_equal_the_dataclass_defaults():

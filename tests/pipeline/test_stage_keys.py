@@ -70,6 +70,11 @@ def test_the_prior_method_is_its_own_baseline_branch():
     assert k["guided"] == k["prior"]
 
 
+def test_the_up_axis_of_mesh_files_re_renders():
+    a, b = keys(["dataset.up=auto"]), keys(["dataset.up=+z"])
+    assert a["render"] != b["render"] and a["guided"] != b["guided"]
+
+
 def test_integral_floats_share_keys():
     assert keys(["guidance.lambda_g=4"]) == keys(["guidance.lambda_g=4.0"])
 

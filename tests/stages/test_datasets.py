@@ -8,8 +8,8 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from stages.datasets.loaders import MeshFolder, gso30, mesh_folder, synthetic30
-from stages.datasets.meshing import MeshError, occupancy_grid, voxel_centers
+from stages.datasets.loaders import MeshFolder, Synthetic30, gso30, mesh_folder, synthetic30
+from stages.datasets.meshing import UP_AXES, MeshError, file_up, occupancy_grid, to_z_up, voxel_centers
 from stages.datasets.synthetic import object_seed, synthetic_object
 from stages.observations import clean, from_views, load_user_observation
 from stages.render_observations import candidate_cameras, object_rng, select_views
@@ -25,6 +25,11 @@ def test_synthetic_objects_are_deterministic_and_canonical():
     lo, hi = a.bounds
     assert np.all(lo >= -0.5) and np.all(hi <= 0.5)
     assert np.isclose((hi - lo).max(), 0.9)
+
+
+def test_a_grid_too_coarse_for_a_thin_part_says_which_key_to_raise():
+    with pytest.raises(ValueError, match=r"grid of 8 cells .*\(raise dataset\.mesh_resolution\)"):
+        synthetic_object("eval", 10, resolution=8)
 
 
 def test_training_and_evaluation_seeds_never_overlap():
@@ -123,6 +128,43 @@ def test_bad_folders_and_meshes_fail_naming_the_culprit(tmp_path):
         gso30(tmp_path)
     with pytest.raises(MeshError, match="dataset.root"):
         MeshFolder(root=None).load()
+
+
+Z_UP_TO_Y_UP = np.array([[1, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0], [0, 0, 0, 1]], float)
+"""(x, y, z) -> (x, z, -y): how Blender's glTF exporter writes a z-up scene."""
+
+
+@pytest.mark.parametrize("up", UP_AXES[1:])
+def test_every_up_axis_is_turned_to_z_by_a_rotation(up):
+    sign, axis = (1.0 if up[0] == "+" else -1.0), "xyz".index(up[1])
+    tip = np.zeros(3)
+    tip[axis] = sign
+    box = trimesh.creation.box((0.1, 0.1, 0.1))
+    box.vertices = np.vstack([box.vertices, tip])  # an unreferenced vertex marks the up axis
+    turned = to_z_up(box, up)
+    np.testing.assert_allclose(turned.vertices[-1], [0.0, 0.0, 1.0], atol=1e-12)
+    assert turned.volume == pytest.approx(box.volume)  # proper: the faces keep facing outwards
+
+
+def test_gltf_files_are_read_y_up_and_other_formats_z_up(tmp_path):
+    tall = trimesh.creation.box((0.2, 0.4, 1.0))  # tallest along z, as the canonical frame wants
+    _write(tmp_path / "gltf", "m.glb", tall.copy().apply_transform(Z_UP_TO_Y_UP))
+    _write(tmp_path / "ply", "m.ply", tall)
+    assert [file_up(tmp_path / f / n) for f, n in (("gltf", "m.glb"), ("ply", "m.ply"))] == ["+y", "+z"]
+    for spec in mesh_folder(tmp_path):
+        np.testing.assert_allclose(spec.load().extents, [0.18, 0.36, 0.9], atol=1e-6)
+    forced = {s.object_id: s for s in mesh_folder(tmp_path, up="+z")}
+    np.testing.assert_allclose(forced["gltf"].load().extents, [0.18, 0.9, 0.36], atol=1e-6)
+    assert forced["gltf"].fingerprint != mesh_folder(tmp_path)[0].fingerprint
+
+
+def test_an_unknown_up_axis_is_refused_naming_the_key(tmp_path):
+    _write(tmp_path / "a", "m.obj", trimesh.creation.box((1.0, 1.0, 1.0)))
+    with pytest.raises(ValueError, match=r"dataset\.up='y': must be one of"):
+        MeshFolder(root=str(tmp_path), up="y")
+    with pytest.raises(ValueError, match=r"dataset\.up='\+y': synthetic30's objects are generated z up"):
+        Synthetic30(up="+y")
+    assert Synthetic30(up="+z").up == "+z"
 
 
 def test_source_fingerprint_changes_with_the_file(tmp_path):
