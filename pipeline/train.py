@@ -8,6 +8,7 @@ import dataclasses
 import datetime as dt
 import hashlib
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -20,9 +21,60 @@ from pipeline import config as _config  # noqa: F401  (registers ${repo_root:})
 
 from stages.backbones.tiny.backbone import DEFAULT_WEIGHTS, TinyBackbone, save_weights
 from stages.backbones.tiny.model import DECODER_FIELDS, TinyConfig
-from stages.backbones.tiny.train import (DATA_VERSION, TrainSettings, ViewSettings, build_training_set, encode_all,
-                                          load_vae, settings_dict, train_flow, train_vae)
+from pipeline.validate import CAMERA_OUTSIDE_CUBE, ConfigError, check_number, check_range
+from stages.backbones.tiny.train import (TrainSettings, ViewSettings, build_training_set, encode_all, load_vae,
+                                          settings_dict, train_flow, train_vae, training_set_path)
+from stages.datasets.loaders import MIN_MESH_RESOLUTION
 
+MIN_INTEGERS = (("threads", 1), ("train.seed", 0), ("train.n_objects", 1), ("train.views_per_object", 1),
+                ("train.mesh_resolution", MIN_MESH_RESOLUTION), ("train.workers", 1), ("train.vae_steps", 1),
+                ("train.vae_batch", 1), ("train.flow_steps", 1), ("train.flow_batch", 1), ("train.decoder_steps", 1),
+                ("views.size", 1))
+POSITIVE = ("train.vae_lr", "train.flow_lr", "train.vae_max_minutes", "train.flow_max_minutes", "views.focal")
+
+
+def _value(cfg: DictConfig, key: str):
+    return OmegaConf.select(cfg, key)
+
+
+def check_training_config(cfg: DictConfig) -> tuple[TrainSettings, ViewSettings, TinyConfig]:
+    """The run's settings, or ConfigError / ValueError naming the first bad key, before any data is
+    rendered: counts and steps of at least one, positive rates and time caps, probabilities in
+    [0, 1], an EMA decay in [0, 1), cameras outside the cube, views the model's image size
+    divides, weights files that exist (one kind of reuse at a time), sizes the model can build."""
+    for key, low in MIN_INTEGERS:
+        check_number(key, _value(cfg, key), low, integer=True)
+    for key in POSITIVE:
+        check_number(key, _value(cfg, key))
+        if not _value(cfg, key) > 0:
+            raise ConfigError(f"{key}={_value(cfg, key)!r}: must be > 0")
+    check_number("train.kl_weight", cfg.train.kl_weight)
+    for key in ("train.cond_dropout", "train.pointmap_prob"):
+        check_range(key, _value(cfg, key), 0.0, 1.0)
+    check_range("train.ema_decay", cfg.train.ema_decay, 0.0, 1.0, high_open=True)
+    if not cfg.views.distance > CAMERA_OUTSIDE_CUBE:
+        raise ConfigError(f"views.distance={cfg.views.distance!r}: must exceed {CAMERA_OUTSIDE_CUBE:.3f} (half the "
+                          "cube's diagonal), or cameras lie inside the object's cube")
+    check_range("views.elevation_min", cfg.views.elevation_min, -90.0, cfg.views.elevation_max)
+    check_range("views.elevation_max", cfg.views.elevation_max, cfg.views.elevation_min, 90.0)
+    _weights_sources(cfg.train)
+    model = TinyConfig(**OmegaConf.to_container(cfg.model, resolve=True))
+    if cfg.views.size % model.image:
+        raise ConfigError(f"views.size={cfg.views.size}: must be a multiple of model.image={model.image} "
+                          "(views are average-pooled to it)")
+    return (TrainSettings(**OmegaConf.to_container(cfg.train, resolve=True)),
+            ViewSettings(**OmegaConf.to_container(cfg.views, resolve=True)), model)
+
+
+def _weights_sources(train: DictConfig) -> None:
+    """``vae_from`` and ``decoder_refit_from`` name existing weights files, and not both at once."""
+    if train.vae_from and train.decoder_refit_from:
+        raise ConfigError("train.vae_from and train.decoder_refit_from: give one (reuse a VAE and train the flow, "
+                          "or keep encoder and flow and train a decoder)")
+    for key in ("vae_from", "decoder_refit_from"):
+        path = train[key]
+        if path and not Path(path).is_file():
+            raise ConfigError(f"train.{key}={path}: no such weights file")
 
 
 def _logger(cfg: DictConfig):
@@ -38,16 +90,17 @@ def _logger(cfg: DictConfig):
 @hydra.main(config_path="../conf", config_name="train", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     """Build the training set, train VAE then flow (or only a new decoder), save weights + provenance."""
+    try:
+        settings, views, model = check_training_config(cfg)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
     torch.set_num_threads(cfg.threads)
-    settings = TrainSettings(**OmegaConf.to_container(cfg.train, resolve=True))
-    views = ViewSettings(**OmegaConf.to_container(cfg.views, resolve=True))
-    model = TinyConfig(**OmegaConf.to_container(cfg.model, resolve=True))
     start = time.time()
     log, run = _logger(cfg)
     ctx = run if run is not None else _Null()
     with ctx:
-        data_path = (Path(cfg.paths.outputs) / "train_data" /
-                     f"train_n{settings.n_objects}_v{settings.views_per_object}_m{settings.mesh_resolution}_d{DATA_VERSION}.npz")
+        data_path = training_set_path(Path(cfg.paths.outputs) / "train_data", settings, model, views)
         data = build_training_set(settings, model, views, data_path)
         grids = np.unpackbits(data["occ"], axis=1)[:, : model.grid ** 3]
         occ = torch.from_numpy(grids).view(-1, model.grid, model.grid, model.grid).bool()

@@ -59,6 +59,14 @@ def check_number(key: str, value: Any, minimum: float = 0.0, integer: bool = Fal
     _require(value >= minimum, key, value, f"must be >= {minimum}")
 
 
+def check_range(key: str, value: Any, low: float, high: float, high_open: bool = False) -> None:
+    """Raise ConfigError naming ``key`` unless ``value`` is a number in [low, high] (in [low,
+    high) when ``high_open``): a probability, a decay, an angle."""
+    check_number(key, value, low)
+    _require(value < high if high_open else value <= high, key, value,
+             f"must be in [{low}, {high}{')' if high_open else ']'}")
+
+
 def finite_floats(node: Any, prefix: str = "") -> None:
     """Refuse inf and NaN anywhere in the config (no knob of this project means anything then)."""
     if isinstance(node, (DictConfig, ListConfig)):

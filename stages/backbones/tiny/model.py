@@ -39,6 +39,23 @@ class TinyConfig:
     decoder_tail: int = 32
     decoder_tail_layers: int = 0
 
+    def __post_init__(self) -> None:
+        """Refuse sizes the architecture cannot build, naming the field (``model.<field>`` in
+        `python -m pipeline.train`), before any data is rendered."""
+        for name, value in asdict(self).items():
+            if not isinstance(value, int) or isinstance(value, bool) or value < (0 if name == "decoder_tail_layers" else 1):
+                raise ValueError(f"model.{name}={value!r}: must be a positive integer")
+        rules = (("grid", self.grid == 4 * self.latent, f"must be 4 x model.latent={self.latent} (the VAE's stride)"),
+                 ("latent", self.latent % self.patch == 0, f"must be a multiple of model.patch={self.patch}"),
+                 ("width", self.width % self.heads == 0, f"must be a multiple of model.heads={self.heads}"),
+                 ("image", self.image % 8 == 0, "must be a multiple of 8 (the image encoder's stride)"),
+                 ("feat", self.feat % 8 == 0, "must be a multiple of 8 (GroupNorm's 8 groups)"),
+                 ("decoder_width", self.decoder_width % 8 == 0, "must be a multiple of 8 (GroupNorm's 8 groups)"),
+                 ("decoder_tail", self.decoder_tail % 8 == 0, "must be a multiple of 8 (GroupNorm's 8 groups)"))
+        for name, ok, expectation in rules:
+            if not ok:
+                raise ValueError(f"model.{name}={getattr(self, name)}: {expectation}")
+
     def to_dict(self) -> dict:
         """Plain dict for provenance JSON."""
         return asdict(self)

@@ -7,6 +7,8 @@ VAE's normalised posterior means.
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import multiprocessing as mp
 import time
@@ -103,6 +105,18 @@ def load_vae(path: str | Path, cfg: TinyConfig) -> tuple[VAE, TinyConfig]:
     vae = VAE(cfg)
     vae.load_state_dict({k[4:]: v for k, v in load_file(str(path)).items() if k.startswith("vae.")})
     return vae.eval(), cfg
+
+
+def training_set_path(folder: Path, settings: TrainSettings, cfg: TinyConfig, views: ViewSettings) -> Path:
+    """Where the training set of these settings is kept under ``folder``: named by everything
+    its arrays depend on (the objects, views per object, mesh resolution, the occupancy grid and
+    image sizes, every view setting, DATA_VERSION), so another grid or camera never reuses it."""
+    content = {"n_objects": settings.n_objects, "views_per_object": settings.views_per_object,
+               "mesh_resolution": settings.mesh_resolution, "grid": cfg.grid, "image": cfg.image,
+               "views": asdict(views), "data_version": DATA_VERSION}
+    digest = hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()[:12]
+    return folder / (f"train_n{settings.n_objects}_v{settings.views_per_object}_m{settings.mesh_resolution}"
+                     f"_g{cfg.grid}_{digest}_d{DATA_VERSION}.npz")
 
 
 def build_training_set(settings: TrainSettings, cfg: TinyConfig, views: ViewSettings, path: Path) -> dict:
