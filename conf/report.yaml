@@ -1,5 +1,7 @@
 # `python -m pipeline.report table=table2` (or any ablation's name: table1, steps, ...; any other sweep: experiment=<name>).
 defaults:
+  - override hydra/job_logging: none
+  - override hydra/hydra_logging: none
   - _self_
 table: table2
 experiment: null         # MLflow experiment to read (default: the one conf/ablation/<table>.yaml writes to); when given, also the output files' name
@@ -48,7 +50,7 @@ caption: >-
   >= {novel_min_angle} degrees from every source view. Embedded backbone and benchmark unless stated.
 hydra:
   run:
-    dir: ${paths.outputs}/hydra/report/${now:%Y-%m-%d_%H-%M-%S}
+    dir: .                # nothing is written for the run itself: only the tables under paths.tables
   output_subdir: null
   job:
     chdir: false

@@ -383,10 +383,14 @@ def write_all(table_name: str, table: dict, perceptual_name: str, out_dir: Path,
 @hydra.main(config_path="../conf", config_name="report", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     """Regenerate one table from MLflow and print it."""
-    from pipeline.tracking import resolve_tracking_uri
+    from pipeline.tracking import check_store_exists, resolve_tracking_uri
 
-    uri = resolve_tracking_uri(cfg.tracking.uri, cfg.paths.outputs)
+    uri = resolve_tracking_uri(cfg.tracking.uri, cfg.paths.outputs, create=False)
     experiment = table_experiment(cfg)
+    try:
+        check_store_exists(uri)
+    except FileNotFoundError as exc:
+        raise SystemExit(f"error: {exc}") from None
     table, perceptual = build(cfg.table, uri, experiment, cfg)
     stem = cfg.experiment or cfg.table
     md = write_all(cfg.table, table, perceptual, Path(cfg.paths.tables), stem)

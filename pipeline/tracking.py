@@ -54,11 +54,22 @@ _log = logging.getLogger(__name__)
 T = TypeVar("T")
 
 
-def default_tracking_uri(outputs: str | os.PathLike[str]) -> str:
-    """`sqlite:///<outputs>/mlflow.db` (the run's paths.outputs), creating the folder if needed."""
+def default_tracking_uri(outputs: str | os.PathLike[str], create: bool = True) -> str:
+    """`sqlite:///<outputs>/mlflow.db` (the run's paths.outputs), creating the folder if needed
+    (unless ``create`` is false: a reader of the store creates nothing)."""
     folder = Path(outputs).absolute()
-    folder.mkdir(parents=True, exist_ok=True)
+    if create:
+        folder.mkdir(parents=True, exist_ok=True)
     return f"{_SQLITE_PREFIX}{folder / 'mlflow.db'}"
+
+
+def check_store_exists(uri: str) -> None:
+    """Raise FileNotFoundError naming the file when a sqlite store does not exist: reading it
+    would create an empty one there (and its folders) and then report that it holds no runs."""
+    path = _sqlite_path(uri)
+    if path is not None and not path.is_file():
+        raise FileNotFoundError(f"no MLflow store at {path}: set tracking.uri, or paths.outputs to the folder the "
+                                "sweep wrote to (its mlflow.db)")
 
 
 def _sqlite_path(uri: str) -> Path | None:
@@ -68,7 +79,7 @@ def _sqlite_path(uri: str) -> Path | None:
     return Path(uri[len(_SQLITE_PREFIX) :].split("?", 1)[0]).absolute()
 
 
-def resolve_tracking_uri(configured: str | None, outputs: str | os.PathLike[str]) -> str:
+def resolve_tracking_uri(configured: str | None, outputs: str | os.PathLike[str], create: bool = True) -> str:
     """The URI to log to: a non-empty configured value, else $MLFLOW_TRACKING_URI, else the
     SQLite store in the run's outputs folder (paths.outputs).
 
@@ -86,7 +97,7 @@ def resolve_tracking_uri(configured: str | None, outputs: str | os.PathLike[str]
         if path is not None and "?" not in uri:
             uri = f"{_SQLITE_PREFIX}{path}"
         return uri
-    return default_tracking_uri(outputs)
+    return default_tracking_uri(outputs, create)
 
 
 def check_tracking_uri(uri: str, timeout_s: float = 3.0) -> None:

@@ -14,6 +14,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from stages.guidance.lattice_kernel import ENERGY_KERNELS, KernelUnavailable, use_kernel
 from stages.guidance.ray_likelihood import REDUCTIONS, TERMS
+from stages.methods.ours import guidance_settings
 
 OBSERVATION_SOURCES = ("rendered", "files")
 MIN_INTEGERS = (("sampler.steps", 1), ("backbone.batch_size", 1), ("score.num_points", 100),
@@ -23,10 +24,10 @@ MIN_INTEGERS = (("sampler.steps", 1), ("backbone.batch_size", 1), ("score.num_po
                 ("backbone.energy_chunk", 0), ("sampler.checkpoints", 0), ("sampler.ensemble", 1),
                 ("render.size", 1), ("render.ring_views", 0), ("render.random_views", 0),
                 ("score.icp.rotation_starts", 1), ("score.icp.iterations", 0), ("score.icp.coarse_points", 3),
-                ("score.icp.refine_points", 3))
+                ("score.icp.refine_points", 3), ("guidance.inner_steps", 1), ("guidance.final_steps", 0))
 CAMERA_OUTSIDE_CUBE = math.sqrt(3) / 2
 """The cameras orbit the origin; beyond this distance every one lies outside the canonical cube."""
-NON_NEGATIVE = ("guidance.lambda_g", "guidance.lambda_f", "guidance.lambda_v", "sampler.cfg_strength",
+NON_NEGATIVE = ("guidance.lambda_g", "guidance.lambda_f", "guidance.lambda_v", "guidance.final_lr", "sampler.cfg_strength",
                 "render.depth_noise", "guidance.posterior_max", "guidance.fill_hidden", "perceptual_reference_mb")
 
 
@@ -120,6 +121,7 @@ def validate(cfg: DictConfig) -> None:
     _require(0 <= g.cooldown_start <= 1, "guidance.cooldown_start", g.cooldown_start, "must be in [0, 1]")
     _named(cfg, "guidance.schedule", "guidance.schedules")
     _named(cfg, "guidance.likelihood", "guidance.likelihoods")
+    _guidance_settings(g)
     lo, hi = cfg.sampler.cfg_interval
     _require(0 <= lo <= hi <= 1, "sampler.cfg_interval", [lo, hi], "must be [lo, hi] with 0 <= lo <= hi <= 1")
     _require(cfg.observability.num_views <= cfg.render.max_views, "observability.num_views",
@@ -127,12 +129,23 @@ def validate(cfg: DictConfig) -> None:
     _render(cfg.render)
     _require(cfg.score.icp.max_correspondence > 0, "score.icp.max_correspondence", cfg.score.icp.max_correspondence,
              "must be a positive distance")
+    experiment = cfg.tracking.experiment
+    _require(not cfg.tracking.enabled or (isinstance(experiment, str) and experiment.strip() != ""), "tracking.experiment",
+             experiment, "must be a non-empty MLflow experiment name")
     _require(cfg.observations.source in OBSERVATION_SOURCES, "observations.source", cfg.observations.source,
              f"must be one of {OBSERVATION_SOURCES}")
     component(cfg, "dataset")
     component(cfg, "method")
     component(cfg, "backbone")
     _energy_kernel(cfg.backbone.energy_kernel, cfg.backbone.device)
+
+
+def _guidance_settings(g: DictConfig) -> None:
+    """The guided velocity's own rules (inner steps only without the network's Jacobian)."""
+    try:
+        guidance_settings(g)
+    except ValueError as exc:
+        raise ConfigError(f"guidance.{exc}") from exc
 
 
 def _render(r: DictConfig) -> None:

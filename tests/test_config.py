@@ -121,11 +121,21 @@ def test_unknown_group_option_fails():
                                           ("dataset.up=+y", "dataset.up"), ("dataset.extent=1.5", "dataset.extent"),
                                           ("dataset.extent=0", "dataset.extent"),
                                           ("dataset.base_seed=-1000", "dataset.base_seed"),
-                                          ("dataset.mesh_resolution=0", "dataset.mesh_resolution")])
+                                          ("dataset.mesh_resolution=0", "dataset.mesh_resolution"),
+                                          ("guidance.inner_steps=0", "guidance.inner_steps"),
+                                          ("guidance.inner_steps=2.5", "guidance.inner_steps"),
+                                          ("guidance.final_steps=-2", "guidance.final_steps"),
+                                          ("guidance.final_lr=-5", "guidance.final_lr"),
+                                          ("tracking.experiment=", "tracking.experiment")])
 def test_bad_values_fail_naming_the_key(override, key):
     cfg = compose_config([override])
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
         validate(cfg)
+
+
+def test_inner_steps_through_the_network_are_refused_before_any_work():
+    with pytest.raises(ConfigError, match=r"guidance\.inner_steps=2: must be >= 1, and 1 with through_network"):
+        validate(compose_config(["guidance.inner_steps=2", "guidance.through_network=true"]))
 
 
 def test_a_view_size_the_tiny_backbone_cannot_pool_is_refused_before_any_work(tmp_path):

@@ -142,3 +142,18 @@ def test_an_unknown_table_is_refused_listing_the_ablations():
 def test_the_subvoxel_table2_has_table2s_rows():
     cfg = compose_config(name="report")
     assert [r.id for r in cfg.tables.table2_subvoxel.rows] == [r.id for r in cfg.tables.table2.rows]
+
+
+def test_a_missing_store_is_refused_and_nothing_is_created(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    from pipeline.config import REPO_ROOT
+
+    missing = tmp_path / "typo"
+    for override in (f"paths.outputs={missing}", f"tracking.uri=sqlite:///{missing / 'x.db'}"):
+        run = subprocess.run([sys.executable, "-m", "pipeline.report", "table=steps", override], cwd=REPO_ROOT,
+                             env=dict(os.environ), capture_output=True, text=True, timeout=120)
+        assert run.returncode == 1 and "error: no MLflow store at" in run.stderr, run.stderr
+        assert not missing.exists()
