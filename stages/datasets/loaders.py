@@ -69,8 +69,12 @@ def synthetic30(num_objects: int = 30, base_seed: int = 0, mesh_resolution: int 
     return specs
 
 
+SOURCE_SUFFIXES = (".mtl", ".bin", ".png", ".jpg", ".jpeg", ".webp", ".tga", ".bmp", ".tif", ".tiff", ".ktx2")
+"""Files beside a mesh that it may read (materials, glTF buffers, textures): they enter its fingerprint."""
+
+
 def _folder_object(oid: str, mesh_path: Path, extent: float, up: str) -> ObjectSpec:
-    siblings = [p for p in mesh_path.parent.rglob("*") if p.is_file() and p.suffix.lower() in (".mtl", ".png", ".jpg")]
+    siblings = [p for p in mesh_path.parent.rglob("*") if p.is_file() and p.suffix.lower() in SOURCE_SUFFIXES]
     load_mesh(mesh_path)
     axis = file_up(mesh_path, up)
     return ObjectSpec(oid, _file_fingerprint([mesh_path, *siblings]) + f"{extent}{axis}",

@@ -174,6 +174,23 @@ def test_source_fingerprint_changes_with_the_file(tmp_path):
     assert mesh_folder(tmp_path)[0].entry != before
 
 
+def test_a_gltf_buffer_enters_the_fingerprint(tmp_path):
+    from trimesh.exchange.gltf import export_gltf
+
+    folder = tmp_path / "box"
+    folder.mkdir()
+    for name, data in export_gltf(trimesh.Scene(trimesh.creation.box())).items():
+        (folder / name).write_bytes(data)
+    before = mesh_folder(tmp_path)[0]
+    np.testing.assert_allclose(before.load().extents, [0.9, 0.9, 0.9], atol=1e-6)
+    stretched = export_gltf(trimesh.Scene(trimesh.creation.box((1.0, 2.0, 1.0))))
+    buffers = sorted(name for name in stretched if name.endswith(".bin"))
+    for name in buffers:
+        (folder / name).write_bytes(stretched[name])  # the .gltf file itself is unchanged
+    after = mesh_folder(tmp_path)[0]
+    assert after.entry != before.entry
+
+
 def test_naming_objects_is_enough_to_select_them():
     from hydra.utils import instantiate
 
