@@ -18,10 +18,9 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from pipeline import config as _config  # noqa: F401  (registers ${repo_root:})
-
+from pipeline.validate import CAMERA_OUTSIDE_CUBE, ConfigError, check_number, check_range
 from stages.backbones.tiny.backbone import DEFAULT_WEIGHTS, TinyBackbone, save_weights
 from stages.backbones.tiny.model import DECODER_FIELDS, TinyConfig
-from pipeline.validate import CAMERA_OUTSIDE_CUBE, ConfigError, check_number, check_range
 from stages.backbones.tiny.train import (TrainSettings, ViewSettings, build_training_set, encode_all, load_vae,
                                           settings_dict, train_flow, train_vae, training_set_path)
 from stages.datasets.loaders import MIN_MESH_RESOLUTION
@@ -45,9 +44,7 @@ def check_training_config(cfg: DictConfig) -> tuple[TrainSettings, ViewSettings,
     for key, low in MIN_INTEGERS:
         check_number(key, _value(cfg, key), low, integer=True)
     for key in POSITIVE:
-        check_number(key, _value(cfg, key))
-        if not _value(cfg, key) > 0:
-            raise ConfigError(f"{key}={_value(cfg, key)!r}: must be > 0")
+        check_number(key, _value(cfg, key), positive=True)
     check_number("train.kl_weight", cfg.train.kl_weight)
     for key in ("train.cond_dropout", "train.pointmap_prob"):
         check_range(key, _value(cfg, key), 0.0, 1.0)

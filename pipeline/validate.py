@@ -51,13 +51,15 @@ def _number(cfg: DictConfig, key: str, minimum: float = 0.0, integer: bool = Fal
     check_number(key, _value(cfg, key), minimum, integer)
 
 
-def check_number(key: str, value: Any, minimum: float = 0.0, integer: bool = False) -> None:
+def check_number(key: str, value: Any, minimum: float = 0.0, integer: bool = False, positive: bool = False) -> None:
     """Raise ConfigError naming ``key`` unless ``value`` is a number (an integer when asked, never
-    a bool) of at least ``minimum``; for the entry points' own settings as for the run's."""
+    a bool) of at least ``minimum`` (above 0 when ``positive``: a rate, a focal length); for the
+    entry points' own settings as for the run's."""
     kind = int if integer else (int, float)
     _require(isinstance(value, kind) and not isinstance(value, bool), key, value,
              f"must be {'an integer' if integer else 'a number'}")
     _require(value >= minimum, key, value, f"must be >= {minimum}")
+    _require(not positive or value > 0, key, value, "must be > 0")
 
 
 def check_range(key: str, value: Any, low: float, high: float, high_open: bool = False) -> None:
@@ -152,7 +154,7 @@ def _render(r: DictConfig) -> None:
     """The simulated cameras: a positive focal length, outside the object's cube, enough candidate
     views for the most views an object is rendered from, elevations and angles that exist."""
     for key in ("focal", "distance"):
-        _require(isinstance(r[key], (int, float)) and r[key] > 0, f"render.{key}", r[key], "must be a positive number")
+        check_number(f"render.{key}", r[key], positive=True)
     _require(r.distance > CAMERA_OUTSIDE_CUBE, "render.distance", r.distance,
              f"must exceed {CAMERA_OUTSIDE_CUBE:.3f} (half the cube's diagonal), or cameras lie inside the object's cube")
     _require(r.ring_views + r.random_views >= r.max_views, "render.max_views", r.max_views,
