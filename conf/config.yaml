@@ -33,5 +33,7 @@ hydra:
   job:
     chdir: false
   callbacks:
+    validate:   # every job of a sweep validated before the first runs
+      _target_: pipeline.callbacks.ValidateSweepCallback
     mlflow:
       _target_: pipeline.callbacks.MlflowSweepCallback

@@ -1,9 +1,12 @@
-"""Hydra callback that opens one MLflow parent run per multirun and closes it with a summary.
+"""Hydra callbacks of a multirun: one validates every job before the first runs, one opens an
+MLflow parent run and closes it with a summary.
 
-Configure it under `hydra.callbacks`:
+Configure them under `hydra.callbacks` (in this order):
 
     hydra:
       callbacks:
+        validate:
+          _target_: pipeline.callbacks.ValidateSweepCallback
         mlflow:
           _target_: pipeline.callbacks.MlflowSweepCallback
           experiment: obsguide
@@ -19,14 +22,17 @@ import csv
 import io
 import logging
 import os
+import sys
 from pathlib import Path
 from typing import Any
 
+from hydra import compose
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
 from pipeline.sweeps import (comparison_plot, comparison_rows, rows_csv, rows_markdown, swept_keys, sweep_description,
-                             sweep_name)
+                             sweep_jobs, sweep_name)
+from pipeline.validate import ConfigError, validate
 from pipeline.tracking import (
     PARENT_RUN_ENV,
     TAG_DESCRIPTION,
@@ -86,6 +92,36 @@ def _log_comparison(parent: JobRun, children: list[Any]) -> None:
         plot = comparison_plot(rows, keys, Path(tmp) / "comparison_cd.png")
         if plot:
             parent.log_artifact(str(plot), "comparison")
+
+
+BASIC_SWEEPER = "hydra._internal.core_plugins.basic_sweeper.BasicSweeper"
+
+
+class ValidateSweepCallback(Callback):
+    """Validate every job's config (`pipeline.validate`) before the first job of a multirun runs.
+
+    Hydra's basic sweeper only checks that each job composes, so a bad value in a later job
+    (``guidance.lambda_g=512,-1``) surfaced when that job started, after the earlier ones had
+    run, and stopped the rest. A refused sweep exits with code 2 naming the job and the key;
+    Hydra turns a callback's exceptions into warnings, so this one exits instead. Sweepers other
+    than the basic one (which choose their jobs as they go) are not checked.
+    """
+
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        """Compose and validate each job the basic sweeper will launch."""
+        if OmegaConf.select(config, "hydra.sweeper._target_", default=BASIC_SWEEPER) != BASIC_SWEEPER:
+            return
+        try:
+            jobs = sweep_jobs(config)
+        except Exception as exc:  # e.g. glob(), which needs Hydra's config loader to list a group
+            _log.warning("sweep jobs not validated before the first runs (each job validates itself): %s", exc)
+            return
+        for overrides in jobs:
+            try:
+                validate(compose(config_name=config.hydra.job.config_name, overrides=overrides))
+            except ConfigError as exc:
+                print(f"error: sweep job `{' '.join(overrides)}`: {exc} (no job of this sweep has run)", file=sys.stderr)
+                raise SystemExit(2) from None
 
 
 class MlflowSweepCallback(Callback):

@@ -41,6 +41,17 @@ def swept_keys(config: DictConfig) -> list[str]:
     return [k for k in keys if _root(k) not in IGNORED_ROOTS]
 
 
+def sweep_jobs(config: DictConfig) -> list[list[str]]:
+    """Every job's overrides, in launch order, as Hydra's basic sweeper expands them: the keys of
+    ``hydra.sweeper.params`` and then the command line's overrides, sweeps as a grid."""
+    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+
+    params = OmegaConf.select(config, "hydra.sweeper.params", default=None) or {}
+    task = OmegaConf.select(config, "hydra.overrides.task", default=[]) or []
+    lines = [f"{key}={value}" for key, value in params.items()] + list(task)
+    return [list(job) for batch in BasicSweeper.split_arguments(_parse(lines), None) for job in batch]
+
+
 def sweep_grid(config: DictConfig) -> dict[str, str]:
     """Each swept key with the values it takes, as written."""
     task = OmegaConf.select(config, "hydra.overrides.task", default=[]) or []

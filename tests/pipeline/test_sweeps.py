@@ -6,7 +6,7 @@ from types import SimpleNamespace
 from omegaconf import OmegaConf
 
 from pipeline.sweeps import (comparison_plot, comparison_rows, job_name, param_key, rows_markdown, swept_keys,
-                             sweep_description, sweep_name)
+                             sweep_description, sweep_jobs, sweep_name)
 
 
 def _launch(task: list[str], params: dict | None = None, sweep_name: str | None = None):
@@ -22,6 +22,30 @@ def test_swept_keys_come_from_sweep_overrides_and_sweeper_params_but_never_paths
     assert sweep_name(_launch(["x=1,2"], sweep_name="table2")) == "table2"
     text = sweep_description(cfg)
     assert "| `guidance.lambda_g` | 64,2048 |" in text and "paths.outputs=/x" in text and "`paths.outputs`" not in text
+
+
+def test_sweep_jobs_are_the_grid_the_basic_sweeper_launches():
+    cfg = _launch(["debug=default", "guidance.lambda_g=64,2048", "seed=0,1"], {"+table2_row": "a,b"})
+    jobs = sweep_jobs(cfg)
+    assert len(jobs) == 8 and jobs[0] == ["+table2_row=a", "debug=default", "guidance.lambda_g=64", "seed=0"]
+    assert jobs[-1] == ["+table2_row=b", "debug=default", "guidance.lambda_g=2048", "seed=1"]
+    assert sweep_jobs(_launch(["seed=3"])) == [["seed=3"]]
+
+
+def test_a_sweep_with_one_bad_job_is_refused_before_any_job_runs(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    from pipeline.config import REPO_ROOT
+
+    command = [sys.executable, "-m", "pipeline", "debug=default", "guidance.lambda_g=1,-1",
+               f"paths.outputs={tmp_path / 'out'}", "-m"]
+    run = subprocess.run(command, cwd=REPO_ROOT, env=dict(os.environ, PYOPENGL_PLATFORM="egl"), capture_output=True,
+                         text=True, timeout=300)
+    assert run.returncode == 2, run.stderr
+    assert "error: sweep job `debug=default guidance.lambda_g=-1" in run.stderr and "guidance.lambda_g=-1: must be >= 0" in run.stderr
+    assert not (tmp_path / "out").exists()  # not even the first job's renders, nor an MLflow store
 
 
 def test_children_are_named_by_their_swept_values_only():
