@@ -73,7 +73,7 @@ from scipy.spatial.transform import Rotation
 from stages.atomic import atomic_write_bytes, atomic_write_json, fsync_dir
 from stages.capture.io import CAMERA_FILE, DEPTH_NPY, DEPTH_PNG, GROUND_TRUTH_FILE, MASK_FILE, RGB_FILE
 from stages.capture.multiview import VIEWS_DIR
-from stages.datasets.meshing import check_up, file_up, load_mesh, normalize_to_canonical, to_z_up
+from stages.datasets.meshing import check_extent, file_up, load_mesh, normalize_to_canonical, to_z_up
 from stages.rendering.cameras import Camera, look_at
 
 GROUND_TRUTH_MESH = "ground_truth.ply"
@@ -227,7 +227,7 @@ class CaptureSettings:
 
     def _check_placement_limits(self) -> None:
         """Tilt and roll angles that exist, a non-negative jitter and margin, one pixel at least."""
-        _check_within("extent", self.extent, 0.0, 1.0, low_open=True)
+        check_extent(self.extent)
         _check_within("max_tilt_deg", self.max_tilt_deg, 0.0, 90.0)
         _check_within("max_roll_deg", self.max_roll_deg, 0.0, 180.0)
         _check_within("center_jitter", self.center_jitter, 0.0, 1.0)
@@ -703,11 +703,10 @@ def simulate_capture(mesh: str | Path | trimesh.Trimesh, out_dir: str | Path,
     ValueError for an unknown ``up``.
     """
     out_dir = Path(out_dir)
-    check_up(up)
     _check_target(out_dir, overwrite)
     in_memory = isinstance(mesh, trimesh.Trimesh)
     source = None if in_memory else str(Path(mesh).resolve())
-    axis = ("+z" if up == "auto" else up) if in_memory else file_up(mesh, up)
+    axis = file_up(source, up)
     upright = to_z_up(mesh if in_memory else load_mesh(mesh), axis)
     shot = _shoot(normalize_to_canonical(upright, settings.extent), settings, seed)
     photos = [_photo(view, settings) for view in shot.views]

@@ -18,7 +18,7 @@ from typing import Callable
 
 import trimesh
 
-from stages.datasets.meshing import MESH_SUFFIXES, MeshError, check_up, file_up, load_mesh, normalize_to_canonical, to_z_up
+from stages.datasets.meshing import MESH_SUFFIXES, MeshError, check_extent, check_up, file_up, load_mesh, normalize_to_canonical, to_z_up
 from stages.datasets.synthetic import kind_for, object_seed, synthetic_object
 
 GSO30_NAMES = ("alarm", "backpack", "bell", "blocks", "chicken", "cream", "elephant", "grandfather",
@@ -149,9 +149,7 @@ class Dataset(ABC):
 
     def __post_init__(self) -> None:
         check_up(self.up, "dataset.up")
-        if not 0 < self.extent <= 1:
-            raise ValueError(f"dataset.extent={self.extent!r}: must be in (0, 1], an object's largest side in the "
-                             "canonical cube [-0.5, 0.5]^3 (beyond 1 it leaves the grid)")
+        check_extent(self.extent, "dataset.extent")
 
     @abstractmethod
     def all_objects(self) -> list[ObjectSpec]:

@@ -78,14 +78,22 @@ def check_up(up: str, key: str = "up") -> None:
         raise ValueError(f"{key}={up!r}: must be one of {UP_AXES} (the axis that points up in the mesh files)")
 
 
-def file_up(path: str | Path, up: str = "auto") -> str:
+def file_up(path: str | Path | None, up: str = "auto") -> str:
     """The up axis of the mesh file at ``path``: ``up`` itself, or under ``auto`` +y for glTF
     (.glb, .gltf: their specification is y up, as Blender and Objaverse write them) and +z for
-    every other format (GSO's OBJ files are z up)."""
+    every other format (GSO's OBJ files are z up) and for no file (a mesh built in memory)."""
     check_up(up)
     if up != "auto":
         return up
-    return "+y" if Path(path).suffix.lower() in Y_UP_SUFFIXES else "+z"
+    return "+y" if path is not None and Path(path).suffix.lower() in Y_UP_SUFFIXES else "+z"
+
+
+def check_extent(extent: float, name: str = "extent") -> None:
+    """Raise ValueError naming ``name`` unless ``extent`` (an object's largest side after
+    `normalize_to_canonical`) lies in (0, 1]: beyond 1 the object leaves the canonical cube."""
+    if not 0 < extent <= 1:
+        raise ValueError(f"{name} must be in (0.0, 1.0], got {extent}: an object's largest side in the canonical "
+                         "cube [-0.5, 0.5]^3 (beyond 1 it leaves the grid)")
 
 
 def to_z_up(mesh: trimesh.Trimesh, up: str) -> trimesh.Trimesh:
