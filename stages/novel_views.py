@@ -20,7 +20,7 @@ from stages.rendering.cameras import Camera
 from stages.seeding import object_rng
 
 STAGE = Stage(
-    name="novel_views", version=1,
+    name="novel_views", version=2,
     reads=("observability.name", "observability.num_views", "render.novel_views", "render.novel_min_angle",
            "render.distance", "render.size", "render.focal", "render.elevation_min", "render.elevation_max", "seed"),
     needs=("render_observations",),

@@ -20,7 +20,7 @@ from stages.rendering.render import render_mesh_views
 from stages.seeding import object_rng
 
 STAGE = Stage(
-    name="render_observations", version=5,
+    name="render_observations", version=6,
     reads=("dataset.name", "dataset.base_seed", "dataset.mesh_resolution", "dataset.extent", "dataset.up", "render.size",
            "render.focal", "render.distance", "render.ring_views", "render.ring_elevation", "render.random_views",
            "render.elevation_min", "render.elevation_max", "render.max_views", "seed"),

@@ -39,14 +39,49 @@ class RenderWorkerError(RuntimeError):
     """The rendering worker died twice on the same frame."""
 
 
+def closed_outward(mesh: trimesh.Trimesh) -> trimesh.Trimesh | None:
+    """``mesh`` wound outward if it bounds a solid with consistent winding, else None.
+
+    Consistent and closed means that every directed edge of a face is matched by the reverse
+    edge of another, counted with multiplicity (so two solids touching along an edge qualify);
+    then a camera outside sees only faces turned towards it once the signed volume is positive.
+    """
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    if len(faces) == 0:
+        return None
+    count = int(faces.max()) + 1
+    edges = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    if not np.array_equal(np.sort(edges[:, 0] * count + edges[:, 1]), np.sort(edges[:, 1] * count + edges[:, 0])):
+        return None
+    corners = np.asarray(mesh.vertices, dtype=np.float64)[faces]
+    volume = np.einsum("ij,ij->i", corners[:, 0], np.cross(corners[:, 1], corners[:, 2])).sum()
+    if volume >= 0:
+        return mesh
+    inverted = mesh.copy()
+    inverted.invert()
+    return inverted
+
+
 def _mesh_node(mesh: trimesh.Trimesh):
-    """The mesh as pyrender draws it: flat-shaded, every material double-sided."""
+    """The mesh as pyrender draws it, flat-shaded and lit on the side that faces the camera.
+
+    pyrender lights a face by its winding's normal, also from behind, so a face seen from its
+    back is left in ambient light alone: the inside of an open cup, a scan's flipped patches,
+    a whole mesh wound inwards. A closed, consistently wound mesh is drawn wound outward with
+    no face culled (only outward faces are visible from outside); any other mesh is drawn twice,
+    once with its faces reversed, culling back faces, so every visible point is drawn by the
+    copy whose normal faces the camera (the same depth either way)."""
     import pyrender
 
-    rendered = pyrender.Mesh.from_trimesh(mesh, smooth=False)
+    closed = closed_outward(mesh)
+    if closed is None:
+        reversed_faces = mesh.copy()
+        reversed_faces.invert()
+        rendered = pyrender.Mesh.from_trimesh([mesh, reversed_faces], smooth=False)
+    else:
+        rendered = pyrender.Mesh.from_trimesh(closed, smooth=False)
     for primitive in rendered.primitives:
-        if primitive.material is not None:
-            primitive.material.doubleSided = True
+        primitive.material.doubleSided = closed is not None
     return rendered
 
 
@@ -169,8 +204,8 @@ def render_mesh(mesh: trimesh.Trimesh, camera: Camera,
                 background: tuple[float, float, float] = (1.0, 1.0, 1.0)) -> RenderResult:
     """Render ``mesh`` (vertex or texture colours) from ``camera``; depth is metric z-depth.
 
-    Materials are double-sided, so the nearest surface is what is seen whatever the
-    triangles' winding (meshes from the wild are often inconsistent).
+    The nearest surface is what is seen and lit on its side facing the camera, whatever the
+    triangles' winding (meshes from the wild are often inconsistent): ``_mesh_node``.
     """
     return render_mesh_views(mesh, [camera], background)[0]
 

@@ -14,7 +14,7 @@ from stages.datasets.synthetic import object_seed, synthetic_object
 from stages.observations import clean, from_views, load_user_observation
 from stages.render_observations import candidate_cameras, object_rng, select_views
 from stages.rendering.cameras import check_rigid, orbit_camera
-from stages.rendering.render import render_depth, render_depths, render_mesh, render_mesh_views
+from stages.rendering.render import closed_outward, render_depth, render_depths, render_mesh, render_mesh_views
 from tests.conftest import compose_config
 
 
@@ -72,7 +72,25 @@ def test_meshes_face_outwards_and_inverted_meshes_render_the_same():
     cam = orbit_camera(30, 30, 1.6, 96, 96, 105.0)
     flipped = mesh.copy()
     flipped.invert()
-    assert np.allclose(render_mesh(mesh, cam).depth, render_mesh(flipped, cam).depth, atol=1e-4)
+    outside, inverted = render_mesh(mesh, cam), render_mesh(flipped, cam)
+    assert np.allclose(outside.depth, inverted.depth, atol=1e-4)
+    assert np.array_equal(outside.rgb, inverted.rgb), "a mesh wound inwards must be lit as the same mesh wound outwards"
+
+
+def test_a_face_seen_from_behind_is_lit_as_seen_from_the_front():
+    closed = trimesh.creation.box((0.6, 0.6, 0.3))
+    lidless = closed.copy()
+    lidless.update_faces(closed.face_normals[:, 2] < 0.5)
+    assert closed_outward(closed) is not None and closed_outward(lidless) is None
+    top = orbit_camera(0, 89.9, 1.6, 96, 96, 105.0)
+    centre = (slice(44, 52), slice(44, 52))
+    lid, floor = render_mesh(closed, top), render_mesh(lidless, top)
+    assert np.all(floor.depth[centre] > lid.depth[centre] + 0.25), "the lidless box is seen down to its floor"
+    assert np.array_equal(floor.rgb[centre], lid.rgb[centre]), "its floor, seen from behind, is lit as the lid is"
+    patchy = closed.copy()
+    patchy.faces[::2] = patchy.faces[::2, ::-1]
+    assert closed_outward(patchy) is None
+    assert np.array_equal(render_mesh(patchy, top).rgb[centre], lid.rgb[centre])
 
 
 def test_view_levels_are_nested_and_seeded():
