@@ -66,12 +66,33 @@ def result_branch(prefix: str, suffix: str, views: str, limit: dict[str, Any],
                  replace=replace, branch=prefix)]
 
 
+STAGE_SETTINGS = (("captures.frame", capture_observations.frame_settings),
+                  ("captures.view", capture_observations.view_settings),
+                  ("captures.report", capture_result.report_settings))
+"""The settings groups the capture stages build, each checked by its own dataclass."""
+
+
+def check_capture_settings(cfg: DictConfig) -> None:
+    """Refuse, before any work and naming the key, the capture settings a stage would refuse part
+    way through (the report's after the sampling): a refinement round set by hand, and the frame,
+    view and report settings as their dataclasses check them."""
+    check_number("captures.depth_fit", cfg.captures.depth_fit, 0.0)  # below 0 the fit's range is reversed
+    if capture_observations.refine_round(cfg) != 0:
+        raise ValueError(f"{capture_observations.REFINE_ROUND}={capture_observations.refine_round(cfg)}: set per "
+                         "node by the capture graph, leave it at 0 (captures.refine_rounds sets how many re-fits)")
+    for group, build in STAGE_SETTINGS:
+        try:
+            build(cfg)
+        except ValueError as exc:
+            raise ValueError(f"{group}.{exc}") from None
+
+
 def capture_graph(cfg: DictConfig) -> Graph:
     """The nodes a capture dataset runs and the nodes holding each branch's per-capture metrics."""
     rounds = int(cfg.captures.refine_rounds)
     if rounds < 0:
         raise ValueError(f"captures.refine_rounds={rounds}: must be >= 0")
-    check_number("captures.depth_fit", cfg.captures.depth_fit, 0.0)  # below 0 the fit's range is reversed
+    check_capture_settings(cfg)
     limit = view_limit(cfg)
     nodes, views = views_nodes(OBSERVE, capture_observations, {}, limit, limit), OBSERVE
     for k in range(rounds):

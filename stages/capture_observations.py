@@ -74,7 +74,8 @@ def stage(cfg: DictConfig) -> Stage:
 def frame_settings(cfg: DictConfig) -> FrameSettings:
     """The frame estimate's settings from the config."""
     f = cfg.captures.frame
-    return FrameSettings(extent=float(cfg.dataset.extent), default_up=tuple(f.default_up), trim=float(f.trim))
+    up = tuple(f.default_up) if OmegaConf.is_list(f.default_up) else (f.default_up,)
+    return FrameSettings(extent=float(cfg.dataset.extent), default_up=up, trim=float(f.trim))
 
 
 def view_settings(cfg: DictConfig) -> ViewSettings:

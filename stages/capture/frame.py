@@ -55,10 +55,14 @@ class FrameSettings:
 
     def __post_init__(self) -> None:
         """Refuse settings that leave no frame."""
-        if not 0 < self.extent <= 1 or not 0 <= self.trim < 0.5:
-            raise ValueError(f"frame: extent must be in (0, 1] and trim in [0, 0.5), got {self.extent}, {self.trim}")
-        if np.linalg.norm(self.default_up) < 1e-9:
-            raise ValueError("frame.default_up must not be zero")
+        if not 0 < self.extent <= 1:
+            raise ValueError(f"extent={self.extent!r}: must be in (0, 1]")
+        if not 0 <= self.trim < 0.5:
+            raise ValueError(f"trim={self.trim!r}: must be in [0, 0.5) (a quantile trimmed off each side)")
+        up = np.asarray(self.default_up, dtype=float)
+        if up.shape != (3,) or not np.all(np.isfinite(up)) or np.linalg.norm(up) < 1e-9:
+            raise ValueError(f"default_up={list(self.default_up)!r}: must be 3 finite numbers, not all zero "
+                             "(gravity up in OpenCV camera axes)")
 
 
 @dataclass(frozen=True)

@@ -51,9 +51,11 @@ class ReportSettings:
 
     def __post_init__(self) -> None:
         """Refuse a tolerance that can never be met."""
-        if not self.coverage_tolerance > 0 or self.coverage_min_m < 0:
-            raise ValueError(f"report: coverage_tolerance must be > 0 and coverage_min_m >= 0, got "
-                             f"{self.coverage_tolerance}, {self.coverage_min_m}")
+        if not np.isfinite(self.coverage_tolerance) or not self.coverage_tolerance > 0:
+            raise ValueError(f"coverage_tolerance={self.coverage_tolerance!r}: must be a positive fraction of the "
+                             "measured box's diagonal")
+        if not np.isfinite(self.coverage_min_m) or self.coverage_min_m < 0:
+            raise ValueError(f"coverage_min_m={self.coverage_min_m!r}: must be a number of metres >= 0")
 
 
 @dataclass

@@ -27,6 +27,8 @@ from stages.capture.frame import ObjectFrame
 from stages.rendering.cameras import Camera, look_at
 
 WHITE = 255.0
+CUBE_HALF_DIAGONAL = float(np.sqrt(3) / 2)
+"""The canonical cube's half-diagonal: a camera nearer the centre stands inside the cube."""
 
 
 @dataclass(frozen=True)
@@ -44,10 +46,15 @@ class ViewSettings:
     distance: float = 1.6
 
     def __post_init__(self) -> None:
-        """Refuse sizes the backbone cannot take and non-positive optics."""
-        if self.size < 64 or self.size % 64 or not self.focal > 0 or not self.distance > 0:
-            raise ValueError(f"view: size must be a multiple of 64, focal and distance > 0, got {self.size}, "
-                             f"{self.focal}, {self.distance}")
+        """Refuse sizes the backbone cannot take, non-positive optics, and a framing whose camera
+        would stand inside the object's cube (the training cameras stood outside it)."""
+        if isinstance(self.size, bool) or not isinstance(self.size, int) or self.size < 64 or self.size % 64:
+            raise ValueError(f"size={self.size!r}: must be a positive multiple of 64 (the backbone's input side)")
+        if not np.isfinite(self.focal) or not self.focal > 0:
+            raise ValueError(f"focal={self.focal!r}: must be a positive number of pixels")
+        if not np.isfinite(self.distance) or not self.distance > CUBE_HALF_DIAGONAL:
+            raise ValueError(f"distance={self.distance!r}: must exceed {CUBE_HALF_DIAGONAL:.3f}, the canonical cube's "
+                             "half-diagonal (the training cameras' distance to the object's centre, outside its cube)")
 
 
 @dataclass

@@ -116,6 +116,24 @@ def test_capture_graph_rounds_and_prior_branch(tmp_path):
     assert list(solo.results) == [""]
 
 
+@pytest.mark.parametrize("override, message", [
+    ("captures.view.size=100", r"captures\.view\.size=100: must be a positive multiple of 64"),
+    ("captures.view.focal=0", r"captures\.view\.focal=0\.0: must be a positive"),
+    ("captures.view.distance=0.5", r"captures\.view\.distance=0\.5: must exceed 0\.866"),
+    ("captures.frame.trim=0.6", r"captures\.frame\.trim=0\.6: must be in \[0, 0\.5\)"),
+    ("captures.frame.default_up=[0,1]", r"captures\.frame\.default_up=\[0, 1\]: must be 3 finite numbers"),
+    ("captures.frame.default_up=[0,0,0]", r"captures\.frame\.default_up=\[0, 0, 0\]: .* not all zero"),
+    ("captures.report.coverage_tolerance=-1", r"captures\.report\.coverage_tolerance=-1\.0: must be a positive"),
+    ("captures.report.coverage_min_m=-0.1", r"captures\.report\.coverage_min_m=-0\.1: must be"),
+    ("captures.refine_round=3", r"captures\.refine_round=3: set per node by the capture graph"),
+])
+def test_capture_settings_a_stage_would_refuse_are_refused_by_the_graph(tmp_path, override, message):
+    """Before, these failed in the stage that reads them (the report's after the sampling), or
+    ran (a two-number up, a framing camera inside the cube), or raised a KeyError."""
+    with pytest.raises(ValueError, match=message):
+        capture_graph(compose_config(["dataset=captures", f"dataset.root={tmp_path}", override]))
+
+
 def test_experiment_graph_runs_captures_through_the_capture_graph(tmp_path):
     from pipeline.graph import experiment_graph
 
