@@ -11,14 +11,16 @@ guided method reads them); every node reads up to `captures.max_views` views of 
 """
 from __future__ import annotations
 
+import math
 from typing import Any
 
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from pipeline.executor import Graph, Node
 from pipeline.graph import BASELINE_PREFIX, METHOD_PREFIX, method_config
 from pipeline.validate import check_number
 from stages import capture_observations, capture_result, decode, observe, sample
+from stages.datasets.meshing import check_extent
 
 OBSERVE, RESULT = "capture_observations", "capture_result"
 VIEWS_NEED, COUNTS_NEED = "render_observations", "observations"
@@ -70,13 +72,21 @@ STAGE_SETTINGS = (("captures.frame", capture_observations.frame_settings),
                   ("captures.view", capture_observations.view_settings),
                   ("captures.report", capture_result.report_settings))
 """The settings groups the capture stages build, each checked by its own dataclass."""
+NUMBERS = (("captures.view.size", True), ("captures.view.focal", False), ("captures.view.distance", False),
+           ("captures.frame.trim", False), ("captures.report.coverage_tolerance", False),
+           ("captures.report.coverage_min_m", False))
+"""The settings' scalar keys, and whether each must be an integer (the dataclasses check their ranges)."""
 
 
 def check_capture_settings(cfg: DictConfig) -> None:
     """Refuse, before any work and naming the key, the capture settings a stage would refuse part
-    way through (the report's after the sampling): a refinement round set by hand, and the frame,
-    view and report settings as their dataclasses check them."""
+    way through (the report's after the sampling): a refinement round set by hand, a value that is
+    not a number (or, for the view's size, not an integer), and the frame, view and report
+    settings as their dataclasses check them."""
     check_number("captures.depth_fit", cfg.captures.depth_fit, 0.0)  # below 0 the fit's range is reversed
+    check_extent(cfg.dataset.extent, "dataset.extent")
+    for key, integer in NUMBERS:
+        check_number(key, OmegaConf.select(cfg, key), -math.inf, integer=integer)
     if capture_observations.refine_round(cfg) != 0:
         raise ValueError(f"{capture_observations.REFINE_ROUND}={capture_observations.refine_round(cfg)}: set per "
                          "node by the capture graph, leave it at 0 (captures.refine_rounds sets how many re-fits)")

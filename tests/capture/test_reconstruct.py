@@ -118,6 +118,8 @@ def test_capture_graph_rounds_and_prior_branch(tmp_path):
 
 @pytest.mark.parametrize("override, message", [
     ("captures.view.size=100", r"captures\.view\.size=100: must be a positive multiple of 64"),
+    ("captures.view.size=320.5", r"captures\.view\.size=320\.5: must be an integer"),
+    ("captures.frame.trim=abc", r"captures\.frame\.trim='abc': must be a number"),
     ("captures.view.focal=0", r"captures\.view\.focal=0\.0: must be a positive"),
     ("captures.view.distance=0.5", r"captures\.view\.distance=0\.5: must exceed 0\.866"),
     ("captures.frame.trim=0.6", r"captures\.frame\.trim=0\.6: must be in \[0, 0\.5\)"),
