@@ -341,6 +341,15 @@ def test_cpu_matmul_choices_are_checked_before_any_work(monkeypatch):
         TinySpec(cpu_matmul="fast")
 
 
+@pytest.mark.parametrize("layer", [-1, 6, 2.5])
+def test_an_attention_layer_the_weights_lack_is_refused_before_any_work(layer):
+    """MV-SAM3D reads one cross-attention layer: -1 silently read the last one (Python's
+    indexing) and 6 raised an IndexError in the middle of sampling."""
+    TinySpec(attention_layer=5).check()
+    with pytest.raises(ValueError, match=r"backbone\.attention_layer=.*: the tiny weights at .* have 6 cross-attention layers \(0 to 5\)"):
+        TinySpec(attention_layer=layer).check()
+
+
 def test_conditioning_in_chunks_equals_one_forward_per_view():
     """A batch larger than CONDITION_CHUNK is encoded in chunks; each view's conditioning is
     the one it gets alone."""

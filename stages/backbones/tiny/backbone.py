@@ -218,7 +218,8 @@ class TinySpec(BackboneSpec):
         return digest if self.dtype == "float32" else f"{digest}:{self.dtype}"
 
     def check(self) -> None:
-        """The device exists and the weights file is a complete safetensors file of matching grid size."""
+        """The device exists and the weights file is a complete safetensors file of matching grid
+        size, with the cross-attention layer MV-SAM3D reads (``attention_layer``)."""
         from safetensors.torch import load_file
 
         super().check()
@@ -233,6 +234,10 @@ class TinySpec(BackboneSpec):
         if cfg.grid != self.grid_resolution:
             raise ValueError(f"backbone.grid_resolution={self.grid_resolution} but the tiny weights at {self.path} "
                              f"decode to {cfg.grid}^3")
+        layer = self.attention_layer
+        if isinstance(layer, bool) or not isinstance(layer, int) or not 0 <= layer < cfg.depth:
+            raise ValueError(f"backbone.attention_layer={layer!r}: the tiny weights at {self.path} have {cfg.depth} "
+                             f"cross-attention layers (0 to {cfg.depth - 1})")
 
     def check_view_size(self, size: int) -> None:
         """The views are average-pooled to the model's image size, so theirs must be a multiple of it."""
