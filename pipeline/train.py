@@ -18,12 +18,13 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from pipeline import config as _config  # noqa: F401  (registers ${repo_root:})
-from pipeline.validate import CAMERA_OUTSIDE_CUBE, ConfigError, check_number, check_range
+from pipeline.validate import ConfigError, check_number, check_range
 from stages.backbones.tiny.backbone import DEFAULT_WEIGHTS, TinyBackbone, save_weights
 from stages.backbones.tiny.model import DECODER_FIELDS, TinyConfig
 from stages.backbones.tiny.train import (TrainSettings, ViewSettings, build_training_set, encode_all, load_vae,
                                           settings_dict, train_flow, train_vae, training_set_path)
 from stages.datasets.loaders import MIN_MESH_RESOLUTION
+from stages.rendering.cameras import CUBE_HALF_DIAGONAL
 
 MIN_INTEGERS = (("threads", 1), ("train.seed", 0), ("train.n_objects", 1), ("train.views_per_object", 1),
                 ("train.mesh_resolution", MIN_MESH_RESOLUTION), ("train.workers", 1), ("train.vae_steps", 1),
@@ -49,8 +50,8 @@ def check_training_config(cfg: DictConfig) -> tuple[TrainSettings, ViewSettings,
     for key in ("train.cond_dropout", "train.pointmap_prob"):
         check_range(key, _value(cfg, key), 0.0, 1.0)
     check_range("train.ema_decay", cfg.train.ema_decay, 0.0, 1.0, high_open=True)
-    if not cfg.views.distance > CAMERA_OUTSIDE_CUBE:
-        raise ConfigError(f"views.distance={cfg.views.distance!r}: must exceed {CAMERA_OUTSIDE_CUBE:.3f} (half the "
+    if not cfg.views.distance > CUBE_HALF_DIAGONAL:
+        raise ConfigError(f"views.distance={cfg.views.distance!r}: must exceed {CUBE_HALF_DIAGONAL:.3f} (half the "
                           "cube's diagonal), or cameras lie inside the object's cube")
     check_range("views.elevation_min", cfg.views.elevation_min, -90.0, cfg.views.elevation_max)
     check_range("views.elevation_max", cfg.views.elevation_max, cfg.views.elevation_min, 90.0)

@@ -15,6 +15,9 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 from stages.guidance.lattice_kernel import ENERGY_KERNELS, KernelUnavailable, use_kernel
 from stages.guidance.ray_likelihood import REDUCTIONS, TERMS
 from stages.methods.ours import guidance_settings
+from stages.metrics.chamfer import CHAMFER_REDUCTIONS
+from stages.metrics.perceptual import BACKBONE_WEIGHT_FILES, STLPIPS_NETS
+from stages.rendering.cameras import CUBE_HALF_DIAGONAL
 
 OBSERVATION_SOURCES = ("rendered", "files")
 MIN_INTEGERS = (("sampler.steps", 1), ("backbone.batch_size", 1), ("score.num_points", 100),
@@ -25,10 +28,15 @@ MIN_INTEGERS = (("sampler.steps", 1), ("backbone.batch_size", 1), ("score.num_po
                 ("render.size", 1), ("render.ring_views", 0), ("render.random_views", 0),
                 ("score.icp.rotation_starts", 1), ("score.icp.iterations", 0), ("score.icp.coarse_points", 3),
                 ("score.icp.refine_points", 3), ("guidance.inner_steps", 1), ("guidance.final_steps", 0))
-CAMERA_OUTSIDE_CUBE = math.sqrt(3) / 2
-"""The cameras orbit the origin; beyond this distance every one lies outside the canonical cube."""
 NON_NEGATIVE = ("guidance.lambda_g", "guidance.lambda_f", "guidance.lambda_v", "guidance.final_lr", "sampler.cfg_strength",
                 "render.depth_noise", "guidance.posterior_max", "guidance.fill_hidden", "perceptual_reference_mb")
+
+BOOLEANS = ("guidance.through_network", "guidance.fill_closed", "guidance.normalize_grad", "guidance.background_rays",
+            "guidance.likelihoods.voxel.background", "guidance.likelihoods.subvoxel.background",
+            "score.chamfer.squared", "score.chamfer.sd_squared", "score.figures", "summary.prior_baseline",
+            "tracking.enabled", "backbone.tiny_test_model")
+"""Switches: a value other than true or false (`through_network=flase`, `figures=off`) is a
+non-empty string, which Python reads as true; keys a config does not have are skipped."""
 
 
 class ConfigError(ValueError):
@@ -108,6 +116,9 @@ def validate(cfg: DictConfig) -> None:
         raise ConfigError(f"{missing[0]} is required (its default is ???): give it on the command line, "
                           f"e.g. {missing[0]}=/path/to/data")
     finite_floats(cfg)
+    for key in BOOLEANS:
+        value = OmegaConf.select(cfg, key, default=False)
+        _require(isinstance(value, bool), key, value, "must be true or false")
     for key in NON_NEGATIVE:
         _number(cfg, key)
     for key, low in MIN_INTEGERS:
@@ -119,7 +130,6 @@ def validate(cfg: DictConfig) -> None:
     _require(g.reduction in REDUCTIONS, "guidance.reduction", g.reduction, f"must be one of {REDUCTIONS}")
     _require(g.terms in TERMS, "guidance.terms", g.terms, f"must be one of {TERMS}")
     _require(g.fill_enclosure <= 6, "guidance.fill_enclosure", g.fill_enclosure, "counts axis directions: 0 to 6")
-    _require(isinstance(g.fill_closed, bool), "guidance.fill_closed", g.fill_closed, "must be true or false")
     _require(0 <= g.cooldown_start <= 1, "guidance.cooldown_start", g.cooldown_start, "must be in [0, 1]")
     _named(cfg, "guidance.schedule", "guidance.schedules")
     _named(cfg, "guidance.likelihood", "guidance.likelihoods")
@@ -129,6 +139,7 @@ def validate(cfg: DictConfig) -> None:
     _require(cfg.observability.num_views <= cfg.render.max_views, "observability.num_views",
              cfg.observability.num_views, f"exceeds render.max_views={cfg.render.max_views}")
     _render(cfg.render)
+    _score(cfg.score)
     _require(cfg.score.icp.max_correspondence > 0, "score.icp.max_correspondence", cfg.score.icp.max_correspondence,
              "must be a positive distance")
     experiment = cfg.tracking.experiment
@@ -155,8 +166,8 @@ def _render(r: DictConfig) -> None:
     views for the most views an object is rendered from, elevations and angles that exist."""
     for key in ("focal", "distance"):
         check_number(f"render.{key}", r[key], positive=True)
-    _require(r.distance > CAMERA_OUTSIDE_CUBE, "render.distance", r.distance,
-             f"must exceed {CAMERA_OUTSIDE_CUBE:.3f} (half the cube's diagonal), or cameras lie inside the object's cube")
+    _require(r.distance > CUBE_HALF_DIAGONAL, "render.distance", r.distance,
+             f"must exceed {CUBE_HALF_DIAGONAL:.3f} (half the cube's diagonal), or cameras lie inside the object's cube")
     _require(r.ring_views + r.random_views >= r.max_views, "render.max_views", r.max_views,
              f"exceeds the render.ring_views + render.random_views = {r.ring_views + r.random_views} candidate views")
     for key in ("ring_elevation", "elevation_min", "elevation_max"):
@@ -164,6 +175,21 @@ def _render(r: DictConfig) -> None:
     _require(r.elevation_min <= r.elevation_max, "render.elevation_min", r.elevation_min,
              f"exceeds render.elevation_max={r.elevation_max}")
     _require(0 <= r.novel_min_angle < 180, "render.novel_min_angle", r.novel_min_angle, "must be in [0, 180) degrees")
+
+
+def _score(s: DictConfig) -> None:
+    """Scoring's choices, which the score stage would otherwise refuse only after the sampling."""
+    c = s.chamfer
+    _require(c.reduction in CHAMFER_REDUCTIONS, "score.chamfer.reduction", c.reduction,
+             f"must be one of {CHAMFER_REDUCTIONS}")
+    _require(isinstance(c.fscore_thresholds, ListConfig), "score.chamfer.fscore_thresholds", c.fscore_thresholds,
+             "must be a list of distances, e.g. [0.01, 0.05]")
+    for threshold in c.fscore_thresholds:
+        check_number("score.chamfer.fscore_thresholds", threshold, positive=True)
+    lpips_nets = tuple(sorted(BACKBONE_WEIGHT_FILES))
+    _require(s.perceptual.net in lpips_nets, "score.perceptual.net", s.perceptual.net, f"must be one of {lpips_nets}")
+    _require(s.perceptual.fallback_net in STLPIPS_NETS, "score.perceptual.fallback_net", s.perceptual.fallback_net,
+             f"must be one of {STLPIPS_NETS} (ST-LPIPS ships weights for these)")
 
 
 def _energy_kernel(choice: str, device: str) -> None:

@@ -8,7 +8,7 @@ from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 
 from pipeline.config import CONF_DIR
-from pipeline.validate import ConfigError, validate
+from pipeline.validate import BOOLEANS, ConfigError, validate
 from tests.conftest import compose_config
 
 GROUPS = ["dataset", "observations", "observability", "backbone", "method", "sampler", "guidance", "render", "decode", "score",
@@ -126,11 +126,43 @@ def test_unknown_group_option_fails():
                                           ("guidance.inner_steps=2.5", "guidance.inner_steps"),
                                           ("guidance.final_steps=-2", "guidance.final_steps"),
                                           ("guidance.final_lr=-5", "guidance.final_lr"),
-                                          ("tracking.experiment=", "tracking.experiment")])
+                                          ("tracking.experiment=", "tracking.experiment"),
+                                          ("score.chamfer.reduction=avg", "score.chamfer.reduction"),
+                                          ("score.chamfer.fscore_thresholds=0.01", "score.chamfer.fscore_thresholds"),
+                                          ("score.chamfer.fscore_thresholds=[0.01,-0.05]", "score.chamfer.fscore_thresholds"),
+                                          ("score.perceptual.net=resnet", "score.perceptual.net"),
+                                          ("score.perceptual.fallback_net=squeeze", "score.perceptual.fallback_net")])
 def test_bad_values_fail_naming_the_key(override, key):
     cfg = compose_config([override])
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
         validate(cfg)
+
+
+def _switches(node, prefix: str = ""):
+    """The keys of a composed config whose values are true or false."""
+    for key, value in node.items():
+        if OmegaConf.is_dict(value):
+            yield from _switches(value, f"{prefix}{key}.")
+        elif isinstance(value, bool):
+            yield f"{prefix}{key}"
+
+
+SWITCH_CONFIGS = (["backbone=sam3d"], ["backbone=trellis"], ["dataset=captures", "dataset.root=/any"], ["debug=default"])
+
+
+def test_every_switch_is_checked_to_be_true_or_false():
+    """validate's BOOLEANS must list every true/false key a config holds (Hydra's own keys apart)."""
+    found = {key for overrides in ([], *SWITCH_CONFIGS) for key in _switches(compose_config(list(overrides)))
+             if not key.startswith("hydra.")}
+    assert found and found <= set(BOOLEANS), f"not checked by validate: {sorted(found - set(BOOLEANS))}"
+
+
+@pytest.mark.parametrize("key", BOOLEANS)
+def test_a_switch_that_is_not_true_or_false_is_refused(key):
+    """A typo (`flase`, `off`) is a non-empty string, which Python reads as true."""
+    overrides = ["backbone=sam3d"] if key.startswith("backbone.") else []
+    with pytest.raises(ConfigError, match=rf"{key.replace('.', chr(92) + '.')}='flase': must be true or false"):
+        validate(compose_config([*overrides, f"{key}=flase"]))
 
 
 def test_inner_steps_through_the_network_are_refused_before_any_work():

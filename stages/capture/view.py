@@ -24,11 +24,9 @@ import numpy as np
 from scipy import ndimage
 
 from stages.capture.frame import ObjectFrame
-from stages.rendering.cameras import Camera, look_at
+from stages.rendering.cameras import CUBE_HALF_DIAGONAL, Camera, look_at
 
 WHITE = 255.0
-CUBE_HALF_DIAGONAL = float(np.sqrt(3) / 2)
-"""The canonical cube's half-diagonal: a camera nearer the centre stands inside the cube."""
 
 
 @dataclass(frozen=True)

@@ -28,6 +28,10 @@ from stages.metrics.alignment import (Normalization, icp_align, normalization_ma
                                       transform_points)
 
 
+CHAMFER_REDUCTIONS = ("sum", "mean")
+"""How CD combines its two directions: their sum (the paper's) or their mean."""
+
+
 @dataclass
 class ChamferResult:
     """Scalar metrics plus the per-point distances they were computed from (for heatmaps)."""
@@ -60,8 +64,8 @@ def chamfer_metrics(pred_pts: np.ndarray, gt_pts: np.ndarray, *, squared: bool =
     prediction's side (exposes spurious geometry). fscore_t: harmonic mean of precision
     frac(d_pg < t) and recall frac(d_gp < t), 0 when both are 0.
     """
-    if reduction not in ("sum", "mean"):
-        raise ValueError(f"reduction must be 'sum' or 'mean', got {reduction!r}")
+    if reduction not in CHAMFER_REDUCTIONS:
+        raise ValueError(f"reduction must be one of {CHAMFER_REDUCTIONS}, got {reduction!r}")
     d_pg, d_gp = _nn_distances(pred_pts, gt_pts), _nn_distances(gt_pts, pred_pts)
     power = 2 if squared else 1
     cd = float(np.mean(d_pg ** power) + np.mean(d_gp ** power))

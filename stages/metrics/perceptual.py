@@ -33,7 +33,8 @@ BACKBONE_WEIGHT_FILES = {"vgg": "vgg16-397923af.pth", "alex": "alexnet-owt-7be5b
 """The hub-cache file names of torchvision's ImageNet weights (``IMAGENET1K_V1``) by LPIPS backbone,
 written out so that asking whether LPIPS can run never imports torchvision (about a second, which
 a cached run should not pay); a test checks them against the pinned torchvision."""
-_STLPIPS_NETS = ("vgg", "alex")
+STLPIPS_NETS = ("vgg", "alex")
+"""The backbones ST-LPIPS ships weights for (the fallback when LPIPS's ImageNet weights are absent)."""
 _NETWORKS: dict[tuple[str, str, str], torch.nn.Module] = {}
 _STLPIPS_NOTE = ("reporting ST-LPIPS (shift-tolerant LPIPS, weights shipped in stlpips-pytorch), "
                  "a different metric comparable only between our own runs")
@@ -270,8 +271,8 @@ class PerceptualMetric:
         self.references = _REFERENCES if references is None else references
         self._run = next(_RUNS)
         self.fallback_net = fallback_net or net
-        if allow_fallback and self.fallback_net not in _STLPIPS_NETS:
-            raise ValueError(f"ST-LPIPS has weights only for {_STLPIPS_NETS}, not {self.fallback_net!r}; use allow_fallback=False")
+        if allow_fallback and self.fallback_net not in STLPIPS_NETS:
+            raise ValueError(f"ST-LPIPS has weights only for {STLPIPS_NETS}, not {self.fallback_net!r}; use allow_fallback=False")
         self.net = net
         self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
         self.lpips_reason = lpips_unavailable_reason(net)

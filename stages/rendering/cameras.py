@@ -92,6 +92,8 @@ def check_intrinsics(K: np.ndarray) -> None:
         raise ValueError(f'"K" has skew {K[0, 1]}: not supported')
 
 
+CUBE_HALF_DIAGONAL = float(np.sqrt(3) / 2)
+"""The canonical cube's half-diagonal: a camera nearer the origin than this may stand inside the cube."""
 PRINCIPAL_POINT_MARGIN = 0.5
 """The principal point may lie outside the image by at most this fraction of its width/height."""
 
