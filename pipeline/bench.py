@@ -521,8 +521,8 @@ def to_markdown(result: dict) -> str:
 
 def check_bench(bench: DictConfig) -> None:
     """Refuse, before any measurement, settings the benchmark cannot run: batch sizes, rounds,
-    objects and steps below 1, a method without a config."""
-    from pipeline.validate import ConfigError, check_number
+    objects and steps below 1, a method without a config, a switch that is not true or false."""
+    from pipeline.validate import ConfigError, check_number, check_switch
 
     if not bench.batches:
         raise ConfigError("bench.batches=[]: give at least one batch size")
@@ -532,6 +532,8 @@ def check_bench(bench: DictConfig) -> None:
         check_number(f"bench.{key}", bench[key], 1, integer=True)
     for name in bench.methods:
         method_config(name, key="bench.methods")
+    for part in ("table2", "default_run"):
+        check_switch(f"bench.{part}.enabled", bench[part].enabled)
 
 
 @hydra.main(config_path="../conf", config_name="bench", version_base="1.3")

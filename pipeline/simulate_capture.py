@@ -13,7 +13,7 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from pipeline import config as _config  # noqa: F401
-from pipeline.validate import check_number
+from pipeline.validate import check_number, check_switch
 from stages.capture.simulate import settings_from_config, simulate_capture
 
 
@@ -26,8 +26,9 @@ def main(cfg: DictConfig) -> None:
         raise SystemExit(2)
     try:
         check_number("seed", cfg.seed, 0, integer=True)
+        check_switch("overwrite", cfg.overwrite)
         settings = settings_from_config(OmegaConf.to_container(cfg.capture, resolve=True))
-        out = simulate_capture(cfg.mesh, cfg.out, settings, seed=int(cfg.seed), overwrite=bool(cfg.overwrite),
+        out = simulate_capture(cfg.mesh, cfg.out, settings, seed=int(cfg.seed), overwrite=cfg.overwrite,
                                up=str(cfg.up))
     except (ValueError, FileExistsError) as exc:
         print(f"error: {exc}", file=sys.stderr)

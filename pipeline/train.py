@@ -18,7 +18,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from pipeline import config as _config  # noqa: F401  (registers ${repo_root:})
-from pipeline.validate import ConfigError, check_number, check_range
+from pipeline.validate import ConfigError, check_number, check_range, check_switch
 from stages.backbones.tiny.backbone import DEFAULT_WEIGHTS, TinyBackbone, save_weights
 from stages.backbones.tiny.model import DECODER_FIELDS, TinyConfig
 from stages.backbones.tiny.train import (TrainSettings, ViewSettings, build_training_set, encode_all, load_vae,
@@ -42,6 +42,7 @@ def check_training_config(cfg: DictConfig) -> tuple[TrainSettings, ViewSettings,
     rendered: counts and steps of at least one, positive rates and time caps, probabilities in
     [0, 1], an EMA decay in [0, 1), cameras outside the cube, views the model's image size
     divides, weights files that exist (one kind of reuse at a time), sizes the model can build."""
+    check_switch("tracking.enabled", cfg.tracking.enabled)
     for key, low in MIN_INTEGERS:
         check_number(key, _value(cfg, key), low, integer=True)
     for key in POSITIVE:

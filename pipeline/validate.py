@@ -70,6 +70,13 @@ def check_number(key: str, value: Any, minimum: float = 0.0, integer: bool = Fal
     _require(not positive or value > 0, key, value, "must be > 0")
 
 
+def check_switch(key: str, value: Any) -> None:
+    """Raise ConfigError naming ``key`` unless ``value`` is true or false: a typo (``flase``,
+    ``off``) is a non-empty string, which Python reads as true; for the entry points' own
+    switches as for the run's (BOOLEANS)."""
+    _require(isinstance(value, bool), key, value, "must be true or false")
+
+
 def check_range(key: str, value: Any, low: float, high: float, high_open: bool = False) -> None:
     """Raise ConfigError naming ``key`` unless ``value`` is a number in [low, high] (in [low,
     high) when ``high_open``): a probability, a decay, an angle."""
@@ -117,8 +124,7 @@ def validate(cfg: DictConfig) -> None:
                           f"e.g. {missing[0]}=/path/to/data")
     finite_floats(cfg)
     for key in BOOLEANS:
-        value = OmegaConf.select(cfg, key, default=False)
-        _require(isinstance(value, bool), key, value, "must be true or false")
+        check_switch(key, OmegaConf.select(cfg, key, default=False))
     for key in NON_NEGATIVE:
         _number(cfg, key)
     for key, low in MIN_INTEGERS:

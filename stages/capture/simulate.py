@@ -141,6 +141,8 @@ class SensorModel:
         """Validate the settings (ValueError naming the field)."""
         if self.quantization not in QUANTIZATIONS:
             raise ValueError(f"sensor.quantization must be one of {QUANTIZATIONS}, got {self.quantization!r}")
+        if not isinstance(self.drop_silhouette, bool):
+            raise ValueError(f"sensor.drop_silhouette must be true or false, got {self.drop_silhouette!r}")
         for name in ("depth_step", "disparity_baseline", "disparity_focal", "disparity_subpixel", "edge_jump_footprints"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"sensor.{name} must be > 0, got {getattr(self, name)}")

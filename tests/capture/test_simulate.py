@@ -223,6 +223,7 @@ def test_an_empty_folder_is_filled(tmp_path):
     (dict(background=(2.0, 0.0, 0.0)), r"background must be in \[0.0, 1.0\], got 2"),
     (dict(background=(1.0, 1.0)), r"background must be 3 numbers"),
     (dict(sensor=dict(max_incidence_deg=0.0)), r"sensor\.max_incidence_deg must be in \(0.0, 90.0\]"),
+    (dict(sensor=dict(drop_silhouette="off")), r"sensor\.drop_silhouette must be true or false, got 'off'"),
 ])
 def test_settings_that_cannot_be_drawn_are_refused_naming_the_field(change, message):
     with pytest.raises(ValueError, match=message):
@@ -255,3 +256,7 @@ def test_entry_point_writes_a_capture_and_refuses_to_overwrite(tmp_path):
     assert read_capture(tmp_path / "cap").rgb.shape == (64, 80, 3)
     again = subprocess.run(command, cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=120)
     assert again.returncode == 2 and "not empty" in again.stderr
+    typo = subprocess.run([*command, "overwrite=flase"], cwd=REPO_ROOT, env=env, capture_output=True, text=True,
+                          timeout=120)
+    assert typo.returncode == 2 and "overwrite='flase': must be true or false" in typo.stderr, typo.stderr
+    assert read_capture(tmp_path / "cap").rgb.shape == (64, 80, 3), "a typo in overwrite must not overwrite"

@@ -114,6 +114,8 @@ def test_the_matmul_ceiling_is_the_faster_path_and_the_report_names_both():
     ("bench.objects=0", r"bench\.objects=0: must be >= 1"),
     ("bench.method_steps=2.5", r"bench\.method_steps=2\.5: must be an integer"),
     ("bench.methods=[prior,nope]", r"bench\.methods='nope': no method config"),
+    ("bench.table2.enabled=flase", r"bench\.table2\.enabled='flase': must be true or false"),
+    ("bench.default_run.enabled=no", r"bench\.default_run\.enabled='no': must be true or false"),
 ])
 def test_settings_the_benchmark_cannot_run_are_refused_naming_the_key(override, message):
     with pytest.raises(ValueError, match=message):

@@ -14,6 +14,7 @@ from tests.conftest import compose_config
 
 @pytest.mark.parametrize("override, message", [
     ("train.n_objects=0", r"train\.n_objects=0: must be >= 1"),
+    ("tracking.enabled=off", r"tracking\.enabled='off': must be true or false"),
     ("train.vae_steps=-1", r"train\.vae_steps=-1: must be >= 1"),
     ("train.flow_batch=0", r"train\.flow_batch=0: must be >= 1"),
     ("train.workers=0", r"train\.workers=0: must be >= 1"),
