@@ -51,6 +51,7 @@ from pipeline.cache import write_report
 from pipeline.config import high_water_mib, peak_memory_mib
 from pipeline.experiment import Experiment
 from pipeline.graph import NOVEL, RENDER, method_config, observation_graph
+from pipeline.validate import bad_input_exits
 from stages.align_score import perceptual_metric
 from stages.backbones.base import Backbone, bf16_supported
 from stages.backbones.tiny.model import dense, onednn_linear_available
@@ -539,9 +540,10 @@ def check_bench(bench: DictConfig) -> None:
 @hydra.main(config_path="../conf", config_name="bench", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     """Run every measurement and write the report."""
-    check_bench(cfg.bench)
+    with bad_input_exits():
+        check_bench(cfg.bench)
+        experiment = Experiment(cfg, progress=False, graph=observation_graph())
     torch.set_num_threads(cfg.threads)
-    experiment = Experiment(cfg, progress=False, graph=observation_graph())
     ex = experiment.executor
     ex.run()
     bb = experiment.context.backbone

@@ -19,6 +19,7 @@ from pipeline import config as _config  # noqa: F401  (registers ${repo_root:})
 from pipeline.cache import atomic_write_bytes
 from pipeline.experiment import Experiment
 from pipeline.graph import BASELINE_PREFIX, METHOD_PREFIX, RENDER
+from pipeline.validate import bad_input_exits
 from stages.datasets.meshing import load_mesh
 from stages.metrics.heatmaps import render_views
 from stages.rendering.cameras import orbit_camera
@@ -64,11 +65,12 @@ def check_figure(figure: DictConfig) -> None:
 @hydra.main(config_path="../conf", config_name="figure", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     """Run (or reuse) the experiment on the first objects and draw ground truth | prior | method."""
-    check_figure(cfg.figure)
-    with open_dict(cfg):
-        cfg.dataset.num_objects = cfg.figure.objects
-        cfg.summary.prior_baseline = True
-    experiment = Experiment(cfg)
+    with bad_input_exits():
+        check_figure(cfg.figure)
+        with open_dict(cfg):
+            cfg.dataset.num_objects = cfg.figure.objects
+            cfg.summary.prior_baseline = True
+        experiment = Experiment(cfg)
     outcome = experiment.run()
     ex, size = experiment.executor, cfg.figure.size
     method_decode = ex.graph.node(ex.graph.results[METHOD_PREFIX]).upstream["decode"]

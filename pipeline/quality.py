@@ -45,6 +45,7 @@ from pipeline.cache import write_report
 from pipeline.experiment import Experiment
 from pipeline.graph import BASELINE_PREFIX, METHOD_PREFIX, OBSERVATIONS, RENDER, method_config
 from pipeline.summary import labelled_grid
+from pipeline.validate import bad_input_exits
 from stages.align_score import uncertainty_terms, volume_terms, voxel_iou
 from stages.datasets.meshing import load_mesh, occupancy_grid
 from stages.decode import logits_to_mesh
@@ -228,7 +229,8 @@ def main(cfg: DictConfig) -> None:
     """Measure and report."""
     torch.set_num_threads(cfg.threads)
     cfg.summary.prior_baseline = True
-    experiment = Experiment(cfg)
+    with bad_input_exits():
+        experiment = Experiment(cfg)
     outcome = experiment.run()
     result = summarise(cfg, outcome, reference_rows(experiment), shuffled_cd(experiment))
     out = Path(cfg.paths.outputs) / "quality"

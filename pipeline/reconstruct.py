@@ -32,6 +32,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from pipeline import config as _config  # noqa: F401  (registers ${repo_root:})
 from pipeline.capture_graph import RESULT, capture_graph
+from pipeline.validate import one_line
 from stages.atomic import fsync_dir
 from stages.capture_result import UNCERTAIN_FILE, WRITES, result_files
 
@@ -97,11 +98,6 @@ def reconstruct(cfg: DictConfig) -> Path:
     out = output_folder(cfg, experiment.objects[0].object_id)
     publish(entry, out, result_files(cfg))
     return out
-
-
-def one_line(exc: BaseException) -> str:
-    """An exception's message and notes on one line."""
-    return "; ".join(part.strip() for part in [str(exc), *getattr(exc, "__notes__", [])] if part.strip())
 
 
 def run(cfg: DictConfig) -> int:

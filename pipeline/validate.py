@@ -6,7 +6,9 @@ refuses its own bad fields); the rest are the run's plain knobs.
 from __future__ import annotations
 
 import math
-from typing import Any
+import sys
+from contextlib import contextmanager
+from typing import Any, Iterator
 
 from hydra.errors import InstantiationException
 from hydra.utils import instantiate
@@ -57,6 +59,23 @@ def _value(cfg: DictConfig, key: str) -> Any:
 
 def _number(cfg: DictConfig, key: str, minimum: float = 0.0, integer: bool = False) -> None:
     check_number(key, _value(cfg, key), minimum, integer)
+
+
+def one_line(exc: BaseException) -> str:
+    """An exception's message and notes on one line."""
+    return "; ".join(part.strip() for part in [str(exc), *getattr(exc, "__notes__", [])] if part.strip())
+
+
+@contextmanager
+def bad_input_exits() -> Iterator[None]:
+    """Around an entry point's checks before any work: a refused input (ValueError,
+    FileNotFoundError) ends the process with one `error:` line on stderr and exit code 2, as
+    `python -m pipeline.reconstruct` reports it, instead of Hydra's trace."""
+    try:
+        yield
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"error: {one_line(exc)}", file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 def check_number(key: str, value: Any, minimum: float = 0.0, integer: bool = False, positive: bool = False) -> None:
