@@ -5,7 +5,7 @@ defaults:
 mesh: ???                 # mesh file (.obj .glb .gltf .ply .stl .off)
 up: auto                  # its up axis, turned against gravity: auto (+y for .glb/.gltf, +z otherwise) or +x -x +y -y +z -z
 out: ???                  # capture folder to write (atomically); refused when it exists and is not empty...
-overwrite: false          # ...unless this is true
+overwrite: false          # ...unless this is true and it is an earlier simulated capture (anything else is kept)
 seed: 0                   # placement and sensor noise
 capture:
   width: 320

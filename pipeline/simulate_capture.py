@@ -3,7 +3,8 @@
 Writes the capture folder read by `stages.capture.io.read_capture` (rgb.png, mask.png,
 depth.npy or depth.png, camera.json) plus ground_truth.json and ground_truth.ply, atomically;
 settings under `capture` (conf/simulate_capture.yaml, docs/capture.md). A non-empty DIR is
-refused unless overwrite=true. Unusable input exits with code 2 and a one-line error.
+refused unless overwrite=true and it is an earlier simulated capture. Unusable input exits with
+code 2 and a one-line error.
 """
 from __future__ import annotations
 

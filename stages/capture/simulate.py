@@ -77,6 +77,8 @@ from stages.datasets.meshing import check_extent, file_up, load_mesh, normalize_
 from stages.rendering.cameras import Camera, look_at
 
 GROUND_TRUTH_MESH = "ground_truth.ply"
+CAPTURE_NAMES = (RGB_FILE, DEPTH_NPY, DEPTH_PNG, MASK_FILE, CAMERA_FILE, VIEWS_DIR, GROUND_TRUTH_FILE, GROUND_TRUTH_MESH)
+"""What the simulator writes at the top of a capture folder: overwriting replaces only such a folder."""
 QUANTIZATIONS = ("metric", "disparity", "none")
 DEPTH_FORMATS = ("npy", "png")
 
@@ -86,7 +88,8 @@ class PlacementError(ValueError):
 
 
 class CaptureExistsError(FileExistsError):
-    """The output folder exists and is not empty, and overwriting was not asked for."""
+    """The output folder exists and is not empty, and overwriting was not asked for or would
+    replace a folder that is not an earlier simulated capture."""
 
 
 def _check_pair(name: str, pair: tuple[float, float], low: float) -> None:
@@ -580,11 +583,20 @@ def _photo(view: _View, settings: CaptureSettings) -> np.ndarray:
 
 
 def _check_target(out_dir: Path, overwrite: bool) -> None:
-    """Refuse a file, or a non-empty folder unless overwriting."""
+    """Refuse a file, a non-empty folder unless overwriting, and, when overwriting, a folder
+    that is not an earlier simulated capture (its ground truth and only what the simulator
+    writes): publishing replaces the whole folder, so out=<a folder of one's own> would delete it."""
     if out_dir.exists() and not out_dir.is_dir():
         raise CaptureExistsError(f"{out_dir}: exists and is not a folder")
-    if out_dir.is_dir() and any(out_dir.iterdir()) and not overwrite:
+    if not out_dir.is_dir() or not any(out_dir.iterdir()):
+        return
+    if not overwrite:
         raise CaptureExistsError(f"{out_dir}: folder exists and is not empty (set overwrite=true to replace it)")
+    foreign = sorted(p.name for p in out_dir.iterdir() if p.name not in CAPTURE_NAMES)
+    if foreign or not (out_dir / GROUND_TRUTH_FILE).is_file():
+        held = ", ".join(foreign[:5]) + (" ..." if len(foreign) > 5 else "") if foreign else f"no {GROUND_TRUTH_FILE}"
+        raise CaptureExistsError(f"{out_dir}: holds {held}, so it is not a simulated capture; overwrite=true replaces "
+                                 "only an earlier simulated capture's folder (the whole folder): choose a new or empty one")
 
 
 @contextlib.contextmanager

@@ -201,9 +201,22 @@ def test_a_non_empty_folder_is_refused_unless_overwrite(tmp_path):
     with pytest.raises(CaptureExistsError, match="not empty"):
         simulate_capture(BOX, out, small_settings())
     assert os.listdir(out) == ["keep.txt"]
-    simulate_capture(BOX, out, small_settings(), overwrite=True)
-    assert not (out / "keep.txt").exists() and read_capture(out).mask is not None
-    assert os.listdir(tmp_path) == ["box"]
+    with pytest.raises(CaptureExistsError, match=r"holds keep\.txt, so it is not a simulated capture"):
+        simulate_capture(BOX, out, small_settings(), overwrite=True)
+    assert os.listdir(out) == ["keep.txt"] and os.listdir(tmp_path) == ["box"], "overwrite must not delete a user's folder"
+
+
+def test_overwrite_replaces_an_earlier_capture_and_nothing_else(tmp_path):
+    out = simulate_capture(BOX, tmp_path / "box", small_settings(), seed=1)
+    simulate_capture(BOX, out, small_settings(), seed=2, overwrite=True)
+    assert read_ground_truth(out).info["seed"] == 2 and os.listdir(tmp_path) == ["box"]
+    (out / "notes.txt").write_text("mine")
+    with pytest.raises(CaptureExistsError, match=r"holds notes\.txt"):
+        simulate_capture(BOX, out, small_settings(), seed=3, overwrite=True)
+    (out / "notes.txt").unlink()
+    (out / "ground_truth.json").unlink()
+    with pytest.raises(CaptureExistsError, match=r"holds no ground_truth\.json"):
+        simulate_capture(BOX, out, small_settings(), seed=3, overwrite=True)
 
 
 def test_an_empty_folder_is_filled(tmp_path):
