@@ -52,7 +52,7 @@ MIN_CELL = 32
 
 def check_figure(figure: DictConfig) -> None:
     """Refuse, before any sampling, a figure that cannot be drawn or written: fewer than one
-    object, cells below MIN_CELL pixels, an ``out`` whose folder is a file."""
+    object, cells below MIN_CELL pixels, an ``out`` whose folder is a file or that is a folder."""
     from pipeline.validate import ConfigError, check_number
 
     for key, low in (("objects", 1), ("size", MIN_CELL)):
@@ -60,6 +60,9 @@ def check_figure(figure: DictConfig) -> None:
     blocking = next((p for p in Path(figure.out).parents if p.exists() and not p.is_dir()), None)
     if blocking is not None:
         raise ConfigError(f"figure.out={figure.out}: {blocking} is a file, not a folder")
+    if Path(figure.out).is_dir():
+        raise ConfigError(f"figure.out={figure.out}: is a folder; give the picture's file name "
+                          f"(e.g. figure.out={Path(figure.out) / 'overview.png'})")
 
 
 @hydra.main(config_path="../conf", config_name="figure", version_base="1.3")
