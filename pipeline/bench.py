@@ -542,8 +542,8 @@ def main(cfg: DictConfig) -> None:
     """Run every measurement and write the report."""
     with bad_input_exits():
         check_bench(cfg.bench)
+        torch.set_num_threads(cfg.threads)
         experiment = Experiment(cfg, progress=False, graph=observation_graph())
-    torch.set_num_threads(cfg.threads)
     ex = experiment.executor
     ex.run()
     bb = experiment.context.backbone

@@ -87,9 +87,9 @@ def check_capture_settings(cfg: DictConfig) -> None:
     check_extent(cfg.dataset.extent, "dataset.extent")
     for key, integer in NUMBERS:
         check_number(key, OmegaConf.select(cfg, key), -math.inf, integer=integer)
-    if capture_observations.refine_round(cfg) != 0:
-        raise ValueError(f"{capture_observations.REFINE_ROUND}={capture_observations.refine_round(cfg)}: set per "
-                         "node by the capture graph, leave it at 0 (captures.refine_rounds sets how many re-fits)")
+    if (round_set := capture_observations.refine_round(cfg)) != 0:
+        raise ValueError(f"{capture_observations.REFINE_ROUND}={round_set}: set per node by the capture graph, "
+                         "leave it at 0 (captures.refine_rounds sets how many re-fits)")
     for group, build in STAGE_SETTINGS:
         try:
             build(cfg)
