@@ -39,7 +39,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import hydra
 import torch
@@ -64,6 +64,11 @@ from stages.methods.multiview import single_view
 from stages.methods.ours import guidance_settings, kernel_factor, likelihood_of, likelihood_rays, observe
 from stages.metrics.perceptual import PerceptualMetric, ReferenceFeatures
 from stages.metrics.scoring import score_object
+
+if TYPE_CHECKING:
+    from stages.guidance.likelihoods import SubvoxelLikelihood, VoxelLikelihood
+    from stages.guidance.ray_likelihood import BatchedRayObservations
+    from stages.inputs import ObjectInputs
 
 
 def _sync() -> None:
@@ -94,7 +99,8 @@ def interleaved_medians(calls: dict, repeats: int) -> dict:
     return {name: statistics.median(values) for name, values in times.items()}
 
 
-def step_calls(cfg: DictConfig, bb: Backbone, inputs, batch: int) -> dict[str, Callable[[], object]]:
+def step_calls(cfg: DictConfig, bb: Backbone, inputs: list[ObjectInputs],
+               batch: int) -> dict[str, Callable[[], object]]:
     """The calls the bench times at ``batch`` objects: one sampling step unguided and guided,
     the floor, and the energy alone (chunked as the step computes it, and in one pass)."""
     objs = [inputs[i % len(inputs)] for i in range(batch)]
@@ -131,7 +137,8 @@ def step_calls(cfg: DictConfig, bb: Backbone, inputs, batch: int) -> dict[str, C
             "energy_torch_s": energy_alone(cfg, likelihood, obs, logits, cfg.backbone.energy_chunk, None)}
 
 
-def step_costs(cfg: DictConfig, bb: Backbone, inputs, batches: list[int], repeats: int) -> dict[str, dict]:
+def step_costs(cfg: DictConfig, bb: Backbone, inputs: list[ObjectInputs], batches: list[int],
+               repeats: int) -> dict[str, dict]:
     """Per batch: the medians of :func:`step_calls`, every batch's calls timed in turns (so the
     batching gain, too, compares batches rather than moments), their ratios, the guided step's
     GFLOP, rate and operator shares."""
@@ -150,8 +157,8 @@ def step_costs(cfg: DictConfig, bb: Backbone, inputs, batches: list[int], repeat
     return costs
 
 
-def energy_alone(cfg: DictConfig, likelihood, obs, logits: torch.Tensor, chunk: int,
-                 factor: int | None) -> Callable[[], torch.Tensor]:
+def energy_alone(cfg: DictConfig, likelihood: VoxelLikelihood | SubvoxelLikelihood, obs: BatchedRayObservations,
+                 logits: torch.Tensor, chunk: int, factor: int | None) -> Callable[[], torch.Tensor]:
     """A call computing the guided step's energy (:func:`ray_energy`, its decoder left out) and
     its gradient on fixed decoded ``logits``: in chunks of ``chunk`` objects as the step computes
     it (``backbone.energy_chunk``: each chunk's grids stay in the CPU's caches), or in one pass
@@ -239,7 +246,7 @@ def _op_category(name: str) -> str:
     return "elementwise_norm"
 
 
-def op_shares(fn, repeats: int = 3) -> dict[str, float]:
+def op_shares(fn: Callable[[], object], repeats: int = 3) -> dict[str, float]:
     """Share of the self CPU time of aten (and oneDNN) operators per kind (matmul/conv, attention,
     elementwise and norms, copies) over ``repeats`` calls under torch's profiler: what the
     time goes to, hence what a larger batch can and cannot amortise."""
@@ -295,7 +302,7 @@ def batching_bound(step: dict, peak: float) -> dict:
     return {"matmul_peak_gflop_per_s": peak, "best_possible_gain": per_object_floor / (one["guided_s"] / int(sizes[0]))}
 
 
-def ray_build(experiment: Experiment, inputs) -> dict:
+def ray_build(experiment: Experiment, inputs: list[ObjectInputs]) -> dict:
     """Building the configured likelihood's observations of one object (the level's views): the
     observations stage's work, done once per object and level."""
     likelihood, resolution = likelihood_of(experiment.cfg.guidance), experiment.context.backbone.grid_resolution
@@ -318,7 +325,7 @@ def _metric_with_kept_reference(perceptual: PerceptualMetric, gt_views) -> Perce
     return run()
 
 
-def score_cost(experiment: Experiment, inputs, peak_gflop_per_s: float) -> dict:
+def score_cost(experiment: Experiment, inputs: list[ObjectInputs], peak_gflop_per_s: float) -> dict:
     """Scoring time per object (prior samples of the first objects), with its breakdown; the GT's
     novel views come from the novel-views stage, as in the pipeline. Also the same scoring with
     the GT's perceptual features kept (what a sweep's later rows pay, measured on a store of
@@ -363,7 +370,7 @@ def score_cost(experiment: Experiment, inputs, peak_gflop_per_s: float) -> dict:
             "perceptual_floor_s": perceptual_gflop / peak_gflop_per_s}
 
 
-def method_costs(experiment: Experiment, inputs, steps: int, names: list[str]) -> dict:
+def method_costs(experiment: Experiment, inputs: list[ObjectInputs], steps: int, names: list[str]) -> dict:
     """Seconds per object of each method for a batch of ``len(inputs)`` objects."""
     cfg = OmegaConf.merge(experiment.cfg, {"sampler": {"steps": steps}})
     out = {}
@@ -376,7 +383,7 @@ def method_costs(experiment: Experiment, inputs, steps: int, names: list[str]) -
     return out
 
 
-def bfloat16_costs(cfg: DictConfig, inputs, batch: int, repeats: int, float32: dict) -> dict | None:
+def bfloat16_costs(cfg: DictConfig, inputs: list[ObjectInputs], batch: int, repeats: int, float32: dict) -> dict | None:
     """The step at ``batch`` with the backbone under bfloat16 autocast, beside ``float32`` (that
     step's costs); None unless the configured backbone runs float32 on a device with native bf16."""
     if OmegaConf.select(cfg, "backbone.dtype") != "float32" or not bf16_supported(cfg.backbone.device):

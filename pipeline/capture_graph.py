@@ -12,7 +12,7 @@ guided method reads them); every node reads up to `captures.max_views` views of 
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from omegaconf import DictConfig, OmegaConf
 
@@ -21,6 +21,9 @@ from pipeline.graph import BASELINE_PREFIX, METHOD_PREFIX, method_config
 from pipeline.validate import check_number
 from stages import capture_observations, capture_result, decode, observe, sample
 from stages.datasets.meshing import check_extent
+
+if TYPE_CHECKING:
+    from types import ModuleType
 
 OBSERVE, RESULT = "capture_observations", "capture_result"
 VIEWS_NEED, COUNTS_NEED = "render_observations", "observations"
@@ -34,7 +37,7 @@ def view_limit(cfg: DictConfig) -> dict[str, Any]:
     return {"observability.num_views": limit}
 
 
-def views_nodes(name: str, module, upstream: dict[str, str], replace: dict[str, Any],
+def views_nodes(name: str, module: ModuleType, upstream: dict[str, str], replace: dict[str, Any],
                 limit: dict[str, Any]) -> list[Node]:
     """A node making views, and the node counting their rays on the likelihood's grid (run only
     when a guided method reads it)."""

@@ -3,11 +3,14 @@ built resources (the backbone, the perceptual metric), so a fully cached run bui
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 from omegaconf import DictConfig
 
 from pipeline.checkpoints import Checkpoints
+
+if TYPE_CHECKING:
+    from stages.backbones.base import Backbone
 
 
 @dataclass
@@ -36,7 +39,7 @@ class Context:
         return replace(self, cfg=cfg, checkpoints=checkpoints)
 
     @property
-    def backbone(self):
+    def backbone(self) -> Backbone:
         """The configured backbone, loaded on first use."""
         from hydra.utils import instantiate
 

@@ -32,6 +32,7 @@ configured dataset, observability level and method (any override applies):
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import hydra
 import numpy as np
@@ -56,6 +57,9 @@ from stages.methods.ours import likelihood_of, likelihood_rays
 from stages.metrics.chamfer import evaluate_geometry
 from stages.observations import voxelize_points
 from stages.seeding import noise_seed
+
+if TYPE_CHECKING:
+    from pipeline.experiment import Outcome
 
 
 def _score(cfg: DictConfig, logits: np.ndarray, gt_mesh) -> tuple[float, float]:
@@ -140,7 +144,7 @@ def _mean_parts(rows: list[dict], key: str) -> dict[str, float]:
     return {part: float(np.mean([r[key][part] for r in rows])) for part in rows[0][key]}
 
 
-def summarise(cfg: DictConfig, outcome, refs: list[dict], shuffled: list[float]) -> dict:
+def summarise(cfg: DictConfig, outcome: Outcome, refs: list[dict], shuffled: list[float]) -> dict:
     """quality.json: means, the reference rows and per-object values."""
     ours, prior = outcome.rows, outcome.prior_rows
     result = {"objects": len(ours), "dataset": cfg.dataset.name, "base_seed": cfg.dataset.base_seed,

@@ -15,12 +15,16 @@ import math
 import statistics
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from pipeline.cache import atomic_write_text
 from pipeline.config import CONF_DIR
+
+if TYPE_CHECKING:
+    import pandas
 
 LOWER_IS_BETTER = {"cd": True, "sd": True, "perceptual": True, "iou": False}
 CAPTION_PARAMS = ("score.num_points", "render.novel_views", "render.novel_min_angle")
@@ -59,7 +63,7 @@ class Cell:
         return text if self.spread is None else f"{text} ± {self.spread:.2g}"
 
 
-def latest_runs(uri: str, experiment: str):
+def latest_runs(uri: str, experiment: str) -> pandas.DataFrame:
     """Finished job runs of an experiment, newest first."""
     from pipeline.tracking import find_runs
 
@@ -72,7 +76,7 @@ def latest_runs(uri: str, experiment: str):
     return frame.sort_values("start_time", ascending=False)
 
 
-def perceptual_column(frame) -> str:
+def perceptual_column(frame: pandas.DataFrame) -> str:
     """Real LPIPS when any run has it, else the shipped ST-LPIPS."""
     for name in ("metrics.lpips", "metrics.stlpips_vgg", "metrics.stlpips_alex"):
         if name in frame.columns and frame[name].notna().any():
@@ -80,7 +84,7 @@ def perceptual_column(frame) -> str:
     return "metrics.lpips"
 
 
-def latest_per_seed(frame) -> list[dict]:
+def latest_per_seed(frame: pandas.DataFrame) -> list[dict]:
     """The newest run of each seed in ``frame`` (ordered newest first), newest first; frames
     without a seed column count as one seed."""
     if SEED not in frame.columns:
@@ -132,7 +136,7 @@ def _tex_cell(cell: Cell, best: float | None) -> str:
     return f"\\textbf{{{text}}}" if best is not None and cell.value == best else text
 
 
-def rows_table(frame, perceptual: str, spec: DictConfig) -> dict:
+def rows_table(frame: pandas.DataFrame, perceptual: str, spec: DictConfig) -> dict:
     """A table of named rows (``spec.rows``: id = the runs' ablation_row param, md / tex labels,
     and the paper's CD / LPIPS alongside when the spec gives them)."""
     rows, used = [], []
@@ -146,7 +150,7 @@ def rows_table(frame, perceptual: str, spec: DictConfig) -> dict:
     return {"rows": rows, "metrics": ["cd", "sd", "perceptual", "iou"], "runs": used}
 
 
-def table1(frame, perceptual: str, spec: DictConfig) -> dict:
+def table1(frame: pandas.DataFrame, perceptual: str, spec: DictConfig) -> dict:
     """Methods x observability levels; the single-view prior at one level only (as the paper)."""
     rows, used, level_names = [], [], levels()
     for method in spec.methods:
@@ -171,7 +175,7 @@ def _unswept_label(runs: list[dict]) -> str:
     return runs[0].get("tags.mlflow.runName", "run")
 
 
-def sweep_table(frame, perceptual: str, spec: DictConfig | None = None) -> dict:
+def sweep_table(frame: pandas.DataFrame, perceptual: str, spec: DictConfig | None = None) -> dict:
     """Any sweep: one row per distinct combination of the swept knobs other than the seed (the
     newest run of each seed)."""
     param_cols = [c for c in frame.columns if c.startswith("params.") and not c.startswith("params.sweep.")
@@ -290,7 +294,7 @@ def plot(table: dict, perceptual_name: str, path: Path) -> None:
     tmp.replace(path)
 
 
-def caption(template: str, frame, perceptual_name: str) -> str:
+def caption(template: str, frame: pandas.DataFrame, perceptual_name: str) -> str:
     """The caption filled with the runs' own settings ("mixed" where runs differ)."""
     values = {}
     for key in CAPTION_PARAMS:
@@ -300,7 +304,7 @@ def caption(template: str, frame, perceptual_name: str) -> str:
     return template.format(perceptual=perceptual_name, **values)
 
 
-def seeds_sentence(table: dict, frame) -> str:
+def seeds_sentence(table: dict, frame: pandas.DataFrame) -> str:
     """How the cells aggregate seeds, when some row ran more than one (else nothing)."""
     counts = {n for n, r in zip(_seed_counts(table), table["rows"]) if r["found"]}
     if max(counts, default=1) < 2:

@@ -5,12 +5,16 @@ from __future__ import annotations
 
 import hashlib
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from omegaconf import OmegaConf
 
 from pipeline.cache import canonical_json
 from pipeline.experiment import Experiment, Outcome
 from pipeline.summary import labelled_grid, per_object_csv
+
+if TYPE_CHECKING:
+    from pipeline.tracking import JobRun
 
 
 def _labels(objects: list, rows: list[dict]) -> list[str]:
@@ -62,7 +66,7 @@ def _pages(folder: Path) -> list[Path]:
     return sorted(folder.glob("*.png"))
 
 
-def log_experiment(run, experiment: Experiment, outcome: Outcome, metrics: dict) -> list[str]:
+def log_experiment(run: JobRun, experiment: Experiment, outcome: Outcome, metrics: dict) -> list[str]:
     """Log one job's results to its MLflow run; returns the figure artifacts' paths."""
     run.log_metrics(metrics)
     run.set_tags({f"stage_key.{node}": key for node, key in outcome.keys.items()})

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import trimesh
@@ -18,6 +19,10 @@ from PIL import Image
 
 from pipeline.stage import Stage
 from stages.datasets.meshing import load_mesh, occupancy_grid
+
+if TYPE_CHECKING:
+    from pipeline.context import Context
+    from stages.metrics.perceptual import PerceptualMetric
 
 STAGE = Stage(
     name="align_score", version=2,
@@ -81,7 +86,7 @@ def uncertainty_terms(logits: np.ndarray, gt: np.ndarray, threshold: float,
             "uncertain_wrong": float(flagged / max(int(uncertain.sum()), 1))}
 
 
-def perceptual_metric(ctx):
+def perceptual_metric(ctx: Context) -> PerceptualMetric:
     """The configured perceptual metric, built once per context; it keeps the ground truth's
     features for views scored again in the process within ``perceptual_reference_mb`` (memory,
     not results: the key is not among the stage's reads)."""
@@ -92,7 +97,7 @@ def perceptual_metric(ctx):
                         lambda: PerceptualMetric(net=p.net, fallback_net=p.fallback_net, reference_mb=budget))
 
 
-def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
+def compute(ctx: Context, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
     """Score each object's decoded mesh against its ground truth."""
     from stages.metrics.scoring import score_object
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
@@ -32,6 +33,9 @@ from stages.capture.view import ConditioningView, ViewSettings, conditioning_vie
 from stages.datasets.meshing import voxel_centers
 from stages.render_observations import RenderedViews
 from stages.rendering.cameras import Camera
+
+if TYPE_CHECKING:
+    from pipeline.context import Context
 
 REFINE_ROUND = "captures.refine_round"
 READS = ("captures.frame", "captures.view", "dataset.extent")
@@ -84,7 +88,7 @@ def view_settings(cfg: DictConfig) -> ViewSettings:
     return ViewSettings(size=int(v.size), focal=float(v.focal), distance=float(v.distance))
 
 
-def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
+def compute(ctx: Context, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
     """Estimate (or re-fit) each capture's frame and write its conditioning views."""
     cfg = ctx.cfg
     for k, (spec, out) in enumerate(zip(objects, out_dirs)):

@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import trimesh
@@ -36,6 +37,10 @@ from stages.capture.multiview import CaptureSet
 from stages.capture.report import (DepthComparison, ReportSettings, box_diagonal, camera_frame_mesh, compare_depth,
                                    fitted_centre_scale, fitted_depth_scale, metrics_of, overlay_image, pooled_metrics,
                                    stacked)
+
+if TYPE_CHECKING:
+    from pipeline.context import Context
+    from stages.render_observations import RenderedViews
 
 WRITES = ("mesh.glb", "mesh.ply", "overlay.png", "report.json")
 UNCERTAIN_FILE = "uncertain.ply"
@@ -93,7 +98,7 @@ def _grouped(params: dict, group: str) -> dict:
     return {**outer, group: inner} if inner else outer
 
 
-def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
+def compute(ctx: Context, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
     """Place, compare and report each capture's reconstruction."""
     cfg = ctx.cfg
     settings = _grouped(read_params(sample.stage(cfg), cfg), "guidance")
@@ -116,7 +121,7 @@ def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
         (out / "report.json").write_text(json.dumps({**metrics_report(captures, comparisons), **report}, indent=1))
 
 
-def coloured_from_every_view(mesh: trimesh.Trimesh | None, views) -> trimesh.Trimesh | None:
+def coloured_from_every_view(mesh: trimesh.Trimesh | None, views: RenderedViews) -> trimesh.Trimesh | None:
     """The canonical mesh recoloured from every conditioning view (the decoder coloured it from
     the views the method conditioned on, the reference only)."""
     if mesh is None:

@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -38,6 +39,10 @@ from stages.methods.ours import likelihood_rays
 from stages.rendering.cameras import Camera, project
 from stages.rendering.render import render_depths
 from stages.seeding import noise_seed
+
+if TYPE_CHECKING:
+    from pipeline.context import Context
+    from stages.backbones.base import Backbone
 
 BASE_READS = ("decode", "backbone.name", "backbone.fingerprint")
 FILL_FILE = "hidden_fill.json"
@@ -115,7 +120,7 @@ def colour_from_views(mesh: trimesh.Trimesh, rgbs: list[np.ndarray], cameras: li
     return np.concatenate([colors, np.full((len(colors), 1), 255, np.uint8)], axis=1)
 
 
-def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
+def compute(ctx: Context, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
     """Decode the batch's latents, mesh each one and colour it from the views that conditioned it."""
     cfg, backbone = ctx.cfg, ctx.backbone
     logits = decoded_logits(backbone, upstream["sample"])
@@ -129,7 +134,7 @@ def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
                     [views.cameras[i] for i in used])
 
 
-def decoded_logits(backbone, samples: list) -> np.ndarray:
+def decoded_logits(backbone: Backbone, samples: list) -> np.ndarray:
     """The batch's occupancy logits (B, R, R, R): each sample's decoded logits, or for an ensemble
     (``sampler.ensemble``) the logits of its members' mean occupancy probability."""
     stacked = np.stack([sample.latents for sample in samples])

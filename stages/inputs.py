@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -12,6 +12,10 @@ from omegaconf import DictConfig
 from stages.observations import RaySet, from_views, load_user_observation, observation_file
 from stages.rendering.cameras import Camera
 from stages.seeding import noise_seed
+
+if TYPE_CHECKING:
+    from stages.backbones.base import Backbone
+    from stages.render_observations import RenderedViews
 
 
 @dataclass
@@ -30,7 +34,7 @@ class ObjectInputs:
     stage), when the method scores them; counted from ``rays`` when missing."""
 
 
-def level_rays(cfg: DictConfig, object_id: str, views, seed: int) -> RaySet:
+def level_rays(cfg: DictConfig, object_id: str, views: RenderedViews, seed: int) -> RaySet:
     """The observed rays of the level's views: the user's file with observations=files, else
     the rendered depth back-projected (with render.depth_noise and render.pixel_stride), plus
     the rays of pixels that saw nothing (background)."""
@@ -41,14 +45,14 @@ def level_rays(cfg: DictConfig, object_id: str, views, seed: int) -> RaySet:
                       r.pixel_stride, seed, background=True)
 
 
-def views_used(views, num_views: int) -> list[int]:
+def views_used(views: RenderedViews, num_views: int) -> list[int]:
     """The indices of an object's first ``num_views`` views, or of all its views when it has
     fewer (a capture's count is its own; a rendered level always has enough: pipeline.validate)."""
     return list(range(min(num_views, len(views.cameras))))
 
 
-def object_inputs(cfg: DictConfig, object_id: str, views, backbone, num_views: int, with_rays: bool,
-                  observations: Any = None) -> ObjectInputs:
+def object_inputs(cfg: DictConfig, object_id: str, views: RenderedViews, backbone: Backbone, num_views: int,
+                  with_rays: bool, observations: Any = None) -> ObjectInputs:
     """Inputs of one object: its first ``num_views`` views (all it has when fewer: a capture),
     rays if asked, its counted observations if given, noise from its own seed."""
     seed = noise_seed(cfg.seed, object_id)
@@ -59,7 +63,7 @@ def object_inputs(cfg: DictConfig, object_id: str, views, backbone, num_views: i
                         noise=object_noise(backbone, seed), observations=observations)
 
 
-def member_inputs(inputs: ObjectInputs, backbone, seed: int, object_id: str, member: int) -> ObjectInputs:
+def member_inputs(inputs: ObjectInputs, backbone: Backbone, seed: int, object_id: str, member: int) -> ObjectInputs:
     """The object's inputs with the noise of ensemble member ``member`` (``sampler.ensemble``): the
     views, rays and observations stay the object's; member 0 is the inputs themselves."""
     if member == 0:
@@ -67,6 +71,6 @@ def member_inputs(inputs: ObjectInputs, backbone, seed: int, object_id: str, mem
     return replace(inputs, noise=object_noise(backbone, noise_seed(seed, object_id, member)))
 
 
-def object_noise(backbone, seed: int) -> torch.Tensor:
+def object_noise(backbone: Backbone, seed: int) -> torch.Tensor:
     """The initial noise of one object from its own seed (independent of batching)."""
     return backbone.noise(1, torch.Generator().manual_seed(seed))["shape"][0]

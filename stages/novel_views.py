@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -18,6 +19,9 @@ from stages.metrics.heatmaps import render_views
 from stages.metrics.novel_views import select_novel_views
 from stages.rendering.cameras import Camera
 from stages.seeding import object_rng
+
+if TYPE_CHECKING:
+    from pipeline.context import Context
 
 STAGE = Stage(
     name="novel_views", version=2,
@@ -36,7 +40,7 @@ class NovelViews:
     gt_views: np.ndarray
 
 
-def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
+def compute(ctx: Context, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
     """Select the level's novel views of each object and render its ground truth from them."""
     cfg, r = ctx.cfg, ctx.cfg.render
     for spec, views, out in zip(objects, upstream["render_observations"], out_dirs):

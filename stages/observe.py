@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -19,6 +20,9 @@ from stages.guidance.ray_likelihood import RayObservations
 from stages.inputs import level_rays
 from stages.methods.ours import likelihood_of, likelihood_rays
 from stages.seeding import noise_seed
+
+if TYPE_CHECKING:
+    from pipeline.context import Context
 
 
 def stage(cfg: DictConfig) -> Stage:
@@ -32,7 +36,7 @@ def stage(cfg: DictConfig) -> Stage:
                  doc="The observed rays of the level counted on the likelihood's grid (hits, free crossings).")
 
 
-def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
+def compute(ctx: Context, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
     """Count each object's rays; an object none of whose rays reaches the grid is refused."""
     cfg = ctx.cfg
     likelihood = likelihood_of(cfg.guidance)

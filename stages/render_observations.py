@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from omegaconf import DictConfig
@@ -18,6 +19,11 @@ from pipeline.stage import Stage
 from stages.rendering.cameras import Camera, orbit_camera, project
 from stages.rendering.render import render_mesh_views
 from stages.seeding import object_rng
+
+if TYPE_CHECKING:
+    from pipeline.context import Context
+    from stages.datasets.loaders import ObjectSpec
+    from stages.rendering.render import RenderResult
 
 STAGE = Stage(
     name="render_observations", version=6,
@@ -58,13 +64,13 @@ def select_views(pool: list[Camera], count: int, rng: np.random.Generator) -> li
     return [pool[i] for i in rng.permutation(len(pool))[:count]]
 
 
-def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
+def compute(ctx: Context, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
     """Render each object into its entry folder."""
     for spec, out in zip(objects, out_dirs):
         render_object(ctx.cfg, spec, out)
 
 
-def render_object(cfg: DictConfig, spec, out: Path) -> None:
+def render_object(cfg: DictConfig, spec: ObjectSpec, out: Path) -> None:
     """The views of one object, its exported mesh and a contact sheet of what was observed."""
     mesh = spec.load()
     rng = object_rng(cfg.seed, spec.object_id, "views")
@@ -84,7 +90,7 @@ def overview_camera(like: Camera) -> Camera:
     return orbit_camera(45.0, 35.0, float(np.linalg.norm(like.center)), like.width, like.height, float(like.K[0, 0]))
 
 
-def contact_sheet(renders) -> np.ndarray:
+def contact_sheet(renders: list[RenderResult]) -> np.ndarray:
     """Rows: RGB, mask, depth (normalised) of every selected view."""
     rows = [np.concatenate([r.rgb for r in renders], axis=1),
             np.concatenate([np.repeat(r.mask[..., None] * 255, 3, -1).astype(np.uint8) for r in renders], axis=1)]

@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from hydra.utils import instantiate
@@ -22,6 +23,9 @@ from omegaconf import DictConfig
 
 from pipeline.stage import Stage
 from stages.inputs import member_inputs, object_inputs
+
+if TYPE_CHECKING:
+    from pipeline.context import Context
 
 BASE_READS = ("method", "backbone.name", "backbone.fingerprint", "backbone.grid_resolution",
               "sampler.rescale_t", "sampler.cfg_strength", "sampler.cfg_interval", "seed")
@@ -84,7 +88,7 @@ def _trajectory(method, ctx, objects: list, member: int) -> dict:
     return {"trajectory": TrajectoryStore(ctx.checkpoints, [spec.entry + suffix for spec in objects])}
 
 
-def compute(ctx, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
+def compute(ctx: Context, objects: list, upstream: dict, out_dirs: list[Path]) -> None:
     """Sample the batch; a non-finite latent is an error (nothing of the batch is cached)."""
     cfg, backbone = ctx.cfg, ctx.backbone
     method = instantiate(cfg.method)

@@ -138,7 +138,7 @@ def bf16_supported(device: str) -> bool:
     return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
 
 
-def autocast_context(device: torch.device, dtype: torch.dtype):
+def autocast_context(device: torch.device, dtype: torch.dtype) -> contextlib.nullcontext[None] | torch.autocast:
     """Autocast to ``dtype`` on ``device``; float32 enters no context at all."""
     if dtype == torch.float32:
         return contextlib.nullcontext()

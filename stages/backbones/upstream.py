@@ -17,13 +17,16 @@ from abc import abstractmethod
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
-from typing import Any, ClassVar, Iterable, Sequence
+from typing import TYPE_CHECKING, Any, ClassVar, Iterable, Sequence
 
 import torch
 from torch import nn
 
 from stages.backbones.base import (Backbone, BackboneSpec, Latent, autocast_context, cfg_active, cfg_combine,
                                    check_dtype, grid_to_tokens, tokens_to_grid)
+
+if TYPE_CHECKING:
+    import contextlib
 
 GPU_DOC = "docs/gpu.md"
 # The tiny DINOv2 stand-in of the test instances, loaded through torch.hub like the real one.
@@ -196,7 +199,7 @@ class UpstreamBackbone(Backbone):
         """Cross-attention layers (one per transformer block)."""
         return len(self.cross_attention)
 
-    def autocast(self):
+    def autocast(self) -> contextlib.nullcontext[None] | torch.autocast:
         """The configured precision (float32: autocast off)."""
         return autocast_context(self.device, self.dtype)
 
@@ -213,7 +216,8 @@ class UpstreamBackbone(Backbone):
         """Occupancy (B, 1, R, R, R) -> posterior-mean latent grid (B, C, L, L, L)."""
 
     def velocity(self, x: Latent, t: torch.Tensor, cond: TokenCondition, cfg_strength: float = 0.0,
-                 cfg_interval: tuple[float, float] = (0.0, 1.0), return_attention: bool = False):
+                 cfg_interval: tuple[float, float] = (0.0, 1.0), return_attention: bool = False
+                 ) -> Latent | tuple[Latent, list[torch.Tensor]]:
         """Shape velocity (CFG applied when active at t), differentiable in x["shape"]; with
         return_attention also every layer's attention over the image patch tokens."""
         shape = x["shape"]

@@ -27,7 +27,8 @@ def _stripes(rng: np.random.Generator, p: float = 0.3) -> float:
     return float(rng.uniform(8, 20)) if rng.random() < p else 0.0
 
 
-def sofa(rng):
+def sofa(rng: np.random.Generator) -> list[Part]:
+    """A sofa: a seat box and a backrest box, most with an armrest box on each side."""
     L, D, H = rng.uniform(1.2, 2.2), rng.uniform(0.6, 1.0), rng.uniform(0.35, 0.5)
     c, c2 = _color(rng), _color(rng)
     arm_w, back_d, back_h = rng.uniform(0.1, 0.2), rng.uniform(0.12, 0.22), rng.uniform(0.3, 0.55)
@@ -39,7 +40,8 @@ def sofa(rng):
     return parts
 
 
-def chair(rng):
+def chair(rng: np.random.Generator) -> list[Part]:
+    """A chair: a thin seat slab, a backrest panel and four square legs."""
     W, D, H = rng.uniform(0.4, 0.6), rng.uniform(0.4, 0.6), rng.uniform(0.4, 0.5)
     c, c2 = _color(rng), _color(rng)
     leg = rng.uniform(0.025, 0.045)
@@ -51,7 +53,8 @@ def chair(rng):
     return parts
 
 
-def table(rng):
+def table(rng: np.random.Generator) -> list[Part]:
+    """A table: a rectangular top on four square legs or, three in ten, a round top on a pedestal and a disc foot."""
     W, D, H = rng.uniform(0.8, 1.6), rng.uniform(0.5, 1.0), rng.uniform(0.5, 0.8)
     c, c2 = _color(rng), _color(rng)
     parts = []
@@ -70,7 +73,8 @@ def table(rng):
     return parts
 
 
-def mug(rng):
+def mug(rng: np.random.Generator) -> list[Part]:
+    """A mug: a cylinder hollowed from the top with a torus handle on a random side (a view may hide it)."""
     R, H = rng.uniform(0.25, 0.4), rng.uniform(0.5, 0.9)
     c = _color(rng)
     ang = rng.uniform(0, 360)
@@ -80,7 +84,8 @@ def mug(rng):
             Part("torus", (H * 0.25, 0.035), (hx * 1.05, hy * 1.05, H / 2), rotation(x=90, z=ang), color=c)]
 
 
-def bottle(rng):
+def bottle(rng: np.random.Generator) -> list[Part]:
+    """A bottle: a cylindrical body, a conical shoulder, a narrow cylindrical neck and a wider cap."""
     R, H = rng.uniform(0.15, 0.3), rng.uniform(0.8, 1.4)
     neck = rng.uniform(0.05, 0.1)
     c, c2 = _color(rng), _color(rng)
@@ -90,7 +95,8 @@ def bottle(rng):
             Part("cylinder", (neck * 1.2, H * 0.04), (0, 0, H * 1.04), color=c2)]
 
 
-def teapot(rng):
+def teapot(rng: np.random.Generator) -> list[Part]:
+    """A teapot: an ellipsoid body, a slanted cylinder spout, a torus handle opposite, a flat lid and a knob."""
     a, c_ = rng.uniform(0.35, 0.5), rng.uniform(0.25, 0.4)
     col, col2 = _color(rng), _color(rng)
     ang = rng.uniform(-20, 20)
@@ -118,15 +124,18 @@ def _vehicle(rng, cars: int):
     return parts
 
 
-def bus(rng):
+def bus(rng: np.random.Generator) -> list[Part]:
+    """A bus: one car of :func:`_vehicle` (a rounded box body with a window band, on four cylinder wheels)."""
     return _vehicle(rng, 1)
 
 
-def train(rng):
+def train(rng: np.random.Generator) -> list[Part]:
+    """A train: two or three :func:`_vehicle` cars in a row, the later ones in colours of their own."""
     return _vehicle(rng, int(rng.integers(2, 4)))
 
 
-def toaster(rng):
+def toaster(rng: np.random.Generator) -> list[Part]:
+    """A toaster: a rounded box with one or two slots carved into its top and a small lever box on one side."""
     W, D, H = rng.uniform(0.5, 0.8), rng.uniform(0.3, 0.45), rng.uniform(0.35, 0.5)
     col = _color(rng)
     parts = [Part("box", (W / 2, D / 2, H / 2, 0.06), (0, 0, H / 2), color=col, stripes=_stripes(rng))]
@@ -138,7 +147,8 @@ def toaster(rng):
     return parts
 
 
-def alarm_clock(rng):
+def alarm_clock(rng: np.random.Generator) -> list[Part]:
+    """An alarm clock: a cylinder lying face forward with a pale dial disc, two ellipsoid bells on top and two feet."""
     R, T = rng.uniform(0.3, 0.45), rng.uniform(0.12, 0.25)
     col, col2 = _color(rng), _color(rng)
     base = R + 0.06
@@ -150,7 +160,8 @@ def alarm_clock(rng):
     return parts
 
 
-def backpack(rng):
+def backpack(rng: np.random.Generator) -> list[Part]:
+    """A backpack: a rounded box, a pocket box on the front, two strap boxes on the back and a torus handle on top."""
     W, D, H = rng.uniform(0.5, 0.7), rng.uniform(0.25, 0.4), rng.uniform(0.7, 1.0)
     col, col2 = _color(rng), _color(rng)
     parts = [Part("box", (W / 2, D / 2, H / 2, 0.12), (0, 0, H / 2), color=col, stripes=_stripes(rng)),
@@ -161,7 +172,8 @@ def backpack(rng):
     return parts
 
 
-def blocks(rng):
+def blocks(rng: np.random.Generator) -> list[Part]:
+    """Toy blocks: a stack of three to six boxes and cylinders, each shifted and turned at random about the vertical."""
     parts, z = [], 0.0
     for _ in range(int(rng.integers(3, 7))):
         kind = rng.choice(["box", "cylinder", "box"])
@@ -178,7 +190,8 @@ def blocks(rng):
     return parts
 
 
-def shelf(rng):
+def shelf(rng: np.random.Generator) -> list[Part]:
+    """A shelf: two side panels, a back panel and two to five boards spaced evenly from bottom to top."""
     W, D, H = rng.uniform(0.6, 1.2), rng.uniform(0.25, 0.45), rng.uniform(0.8, 1.6)
     col = _color(rng)
     t = 0.025
@@ -190,7 +203,8 @@ def shelf(rng):
     return parts
 
 
-def lamp(rng):
+def lamp(rng: np.random.Generator) -> list[Part]:
+    """A lamp: a disc base, a thin cylinder pole and a conical shade hollowed by a slightly smaller cone."""
     H, Rb = rng.uniform(0.8, 1.3), rng.uniform(0.15, 0.25)
     col, col2 = _color(rng), _color(rng)
     rs_b, rs_t, hs = rng.uniform(0.2, 0.35), rng.uniform(0.1, 0.2), rng.uniform(0.12, 0.2)
@@ -200,7 +214,8 @@ def lamp(rng):
             Part("cone", (rs_b - 0.02, rs_t - 0.02, hs + 0.01), (0, 0, H), carve=True)]
 
 
-def bowl(rng):
+def bowl(rng: np.random.Generator) -> list[Part]:
+    """A bowl: an ellipsoid hollowed by a smaller one and cut off flat by a box at or above its middle."""
     R = rng.uniform(0.4, 0.6)
     flat = rng.uniform(0.5, 0.9)
     col = _color(rng)
@@ -209,7 +224,8 @@ def bowl(rng):
             Part("box", (R * 1.2, R * 1.2, R), (0, 0, R * flat + R * rng.uniform(0.0, 0.3) + R), carve=True)]
 
 
-def shoe(rng):
+def shoe(rng: np.random.Generator) -> list[Part]:
+    """A shoe: a flat sole, a long ellipsoid upper and a taller ellipsoid at the heel, cut flat at the ground."""
     L, W = rng.uniform(0.9, 1.2), rng.uniform(0.3, 0.42)
     col, col2 = _color(rng), _color(rng)
     return [Part("box", (L / 2, W / 2, 0.04, 0.03), (0, 0, 0.04), color=col2),
@@ -218,7 +234,8 @@ def shoe(rng):
             Part("box", (L, W, 0.2), (0, 0, -0.2), carve=True)]
 
 
-def stool(rng):
+def stool(rng: np.random.Generator) -> list[Part]:
+    """A stool: a round seat disc on three or four thin cylinder legs."""
     R, H = rng.uniform(0.2, 0.35), rng.uniform(0.5, 0.8)
     col, col2 = _color(rng), _color(rng)
     legs = int(rng.integers(3, 5))
@@ -229,7 +246,8 @@ def stool(rng):
     return parts
 
 
-def cups(rng):
+def cups(rng: np.random.Generator) -> list[Part]:
+    """Stacking cups: two to four solid cones widening upwards, stacked, each narrower than the one below."""
     parts, z = [], 0.0
     R0 = rng.uniform(0.2, 0.3)
     for k in range(int(rng.integers(2, 5))):

@@ -30,10 +30,16 @@ import subprocess
 import tempfile
 from functools import lru_cache
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 
 from stages.guidance.ray_likelihood import BatchedRayObservations
+
+if TYPE_CHECKING:
+    from torch.autograd.function import FunctionCtx
+
+    from stages.guidance.ray_likelihood import Observations
 
 ENERGY_KERNELS = ("auto", "compiled", "torch")
 SOURCE = Path(__file__).with_name("kernels") / "lattice_energy.c"
@@ -137,7 +143,7 @@ def kernel_status() -> str | None:
     return None if lib is not None else reason
 
 
-def applies(logits: torch.Tensor, obs) -> bool:
+def applies(logits: torch.Tensor, obs: Observations) -> bool:
     """Whether the kernel computes this energy: CPU float32 logits, dense-layout observations."""
     return (isinstance(obs, BatchedRayObservations) and obs.dense_free is not None
             and logits.device.type == "cpu" and logits.dtype == torch.float32)
@@ -179,7 +185,7 @@ class LatticeEnergy(torch.autograd.Function):
     gradient is the kernel's, computed in the forward and scaled by the incoming gradient."""
 
     @staticmethod
-    def forward(ctx, logits: torch.Tensor, factor: int, obs: BatchedRayObservations, w_occ: torch.Tensor,
+    def forward(ctx: FunctionCtx, logits: torch.Tensor, factor: int, obs: BatchedRayObservations, w_occ: torch.Tensor,
                 w_free: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(total, occupancy, free), each (B,) in the logits' dtype; occupancy and free unweighted."""
         occ, free, grad = lattice_sums(logits, factor, obs, w_occ, w_free)
@@ -189,7 +195,7 @@ class LatticeEnergy(torch.autograd.Function):
         return w_occ * occ + w_free * free, occ, free
 
     @staticmethod
-    def backward(ctx, grad_total: torch.Tensor, _occ: torch.Tensor, _free: torch.Tensor
+    def backward(ctx: FunctionCtx, grad_total: torch.Tensor, _occ: torch.Tensor, _free: torch.Tensor
                  ) -> tuple[torch.Tensor, None, None, None, None]:
         """The kernel's gradient scaled per sample."""
         grad, = ctx.saved_tensors

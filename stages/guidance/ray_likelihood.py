@@ -28,11 +28,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields, replace
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+
+if TYPE_CHECKING:
+    from torch.autograd.function import FunctionCtx
 
 ArrayLike = np.ndarray | torch.Tensor
 
@@ -587,8 +590,8 @@ class DenseRayNLL(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, logits: torch.Tensor, free: torch.Tensor, hit_voxel: torch.Tensor, hit_count: torch.Tensor
-                ) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(ctx: FunctionCtx, logits: torch.Tensor, free: torch.Tensor, hit_voxel: torch.Tensor,
+                hit_count: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, N) logits and free counts, (B, K) hit voxels and counts -> (occupancy, free) sums."""
         occupancy = (hit_count * F.softplus(-logits.gather(1, hit_voxel))).sum(dim=1)
         free_term = F.softplus(logits).mul_(free).sum(dim=1)
@@ -596,7 +599,7 @@ class DenseRayNLL(torch.autograd.Function):
         return occupancy, free_term
 
     @staticmethod
-    def backward(ctx, grad_occupancy: torch.Tensor, grad_free: torch.Tensor
+    def backward(ctx: FunctionCtx, grad_occupancy: torch.Tensor, grad_free: torch.Tensor
                  ) -> tuple[torch.Tensor, None, None, None]:
         """free * g_free * sigmoid over the grid, plus g_occ * hits * (sigmoid - 1) at the hit
         voxels; the counts get no gradient."""

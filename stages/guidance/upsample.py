@@ -17,7 +17,12 @@ rounding (``tests/guidance/test_upsample.py``).
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
+
+if TYPE_CHECKING:
+    from torch.autograd.function import FunctionCtx
 
 
 def upsample_trilinear(logits: torch.Tensor, factor: int) -> torch.Tensor:
@@ -104,7 +109,7 @@ class _TrilinearUpsample(torch.autograd.Function):
     """axis_interpolate on each axis forward, axis_adjoint on each axis backward."""
 
     @staticmethod
-    def forward(ctx, logits: torch.Tensor, factor: int) -> torch.Tensor:
+    def forward(ctx: FunctionCtx, logits: torch.Tensor, factor: int) -> torch.Tensor:
         """The separable interpolation, last axis first (each pass reads the smallest tensor)."""
         ctx.factor = factor
         for dim in (3, 2, 1):
@@ -112,7 +117,7 @@ class _TrilinearUpsample(torch.autograd.Function):
         return logits
 
     @staticmethod
-    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:
+    def backward(ctx: FunctionCtx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:
         """The separable adjoint, last axis first (each pass halves the tensor it reads)."""
         grad = grad.contiguous()
         for dim in (3, 2, 1):

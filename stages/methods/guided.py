@@ -13,7 +13,7 @@ are counted.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import torch
 
@@ -21,6 +21,11 @@ from stages.guidance.lattice_kernel import applies, lattice_energy
 from stages.guidance.ray_likelihood import normalisers, observation_rows, ray_nll_terms
 from stages.backbones.base import Latent
 from stages.methods.sampler import VelocityFn, clean_estimate
+
+if TYPE_CHECKING:
+    from torch.autograd.function import FunctionCtx
+
+    from stages.guidance.ray_likelihood import Observations
 
 
 EnergyFn = Callable[[torch.Tensor], tuple[torch.Tensor, dict[str, torch.Tensor]]]
@@ -71,7 +76,7 @@ class GuidanceTrace:
         return out
 
 
-def ray_energy(decode: Callable[[torch.Tensor], torch.Tensor], obs, lambda_f: float, reduction: str,
+def ray_energy(decode: Callable[[torch.Tensor], torch.Tensor], obs: Observations, lambda_f: float, reduction: str,
                terms: str, grid_logits: Callable[[torch.Tensor], torch.Tensor] = lambda logits: logits,
                chunk: int = 0, kernel_factor: int | None = None) -> EnergyFn:
     """J(x1) = occupancy + lambda_f * free-space term of ray_nll on the decoded logits (per
@@ -124,8 +129,10 @@ class _ChunkedEnergy(torch.autograd.Function):
     replays (scaled by the incoming gradient): the caller's autograd sees one node."""
 
     @staticmethod
-    def forward(ctx, x1: torch.Tensor, energy_of_chunk, bounds: list[tuple[int, int]]
-                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def forward(ctx: FunctionCtx, x1: torch.Tensor,
+                energy_of_chunk: Callable[[torch.Tensor, tuple[int, int]],
+                                          tuple[torch.Tensor, dict[str, torch.Tensor]]],
+                bounds: list[tuple[int, int]]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(total, occupancy, free) per sample; each chunk's gradient is kept for the backward."""
         totals, grads, occupancy, free = [], [], [], []
         for bound in bounds:
@@ -143,7 +150,7 @@ class _ChunkedEnergy(torch.autograd.Function):
         return torch.cat(totals), occupancy, free
 
     @staticmethod
-    def backward(ctx, grad_total: torch.Tensor, _occupancy: torch.Tensor, _free: torch.Tensor
+    def backward(ctx: FunctionCtx, grad_total: torch.Tensor, _occupancy: torch.Tensor, _free: torch.Tensor
                  ) -> tuple[torch.Tensor, None, None]:
         """The saved gradient scaled per sample by the total's incoming gradient."""
         grad, = ctx.saved_tensors

@@ -8,6 +8,8 @@ clamped at ``min_weight`` and renormalised. The weights come from a one-step war
 """
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 
 from stages.backbones.base import Backbone, Latent
@@ -54,7 +56,7 @@ class MultiViewFusion:
         return {**x, "shape": (self.weights[..., None] * v).sum(dim=1)}
 
 
-def single_view(backbone: Backbone, cond, cfg_strength: float, cfg_interval: tuple[float, float]) -> VelocityFn:
+def single_view(backbone: Backbone, cond: Any, cfg_strength: float, cfg_interval: tuple[float, float]) -> VelocityFn:
     """The plain conditional velocity (CFG applied inside its interval)."""
 
     def velocity(x: Latent, t: torch.Tensor, step: int) -> Latent:

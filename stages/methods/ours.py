@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import TYPE_CHECKING, Callable, ClassVar
 
 import torch
 from hydra.utils import instantiate
@@ -21,6 +21,9 @@ from stages.methods.prior import Prior
 from stages.methods.resume import TrajectoryCheckpoints, TrajectoryStore, milestones
 from stages.observations import RaySet
 
+if TYPE_CHECKING:
+    from stages.guidance.likelihoods import SubvoxelLikelihood, VoxelLikelihood
+
 
 DECODE_GUIDANCE_KEYS = ("fill_hidden", "fill_enclosure", "fill_min_views", "fill_closed")
 """Guidance settings only the decode stage reads (a sweep over them reuses the samples)."""
@@ -31,12 +34,12 @@ def guidance_reads(cfg: DictConfig) -> tuple[str, ...]:
     return tuple(f"guidance.{key}" for key in cfg.guidance if key not in DECODE_GUIDANCE_KEYS)
 
 
-def likelihood_of(g: DictConfig):
+def likelihood_of(g: DictConfig) -> VoxelLikelihood | SubvoxelLikelihood:
     """The configured likelihood component (``guidance.likelihoods[guidance.likelihood]``)."""
     return instantiate(g.likelihoods[g.likelihood])
 
 
-def schedule_of(g: DictConfig):
+def schedule_of(g: DictConfig) -> Callable[[float], float]:
     """The configured weight schedule (``guidance.schedules[guidance.schedule]``)."""
     return instantiate(g.schedules[g.schedule])
 
@@ -53,7 +56,8 @@ def likelihood_rays(r: RaySet) -> Rays:
     return Rays.make(r.origins, r.points, r.background_origins, r.background_dirs)
 
 
-def observe(likelihood, objects: list[ObjectInputs], backbone: Backbone) -> BatchedRayObservations:
+def observe(likelihood: VoxelLikelihood | SubvoxelLikelihood, objects: list[ObjectInputs],
+            backbone: Backbone) -> BatchedRayObservations:
     """Each object's rays on the likelihood's grid (the observations stage's counts, or counted
     here), batched for the energy of a step; an object none of whose rays reach the grid is refused."""
     obs = [o.observations if o.observations is not None
@@ -73,7 +77,7 @@ def energy_of(backbone: Backbone, objects: list[ObjectInputs], cfg: DictConfig) 
                       g.terms, likelihood.grid_logits, cfg.backbone.energy_chunk, kernel_factor(likelihood, cfg))
 
 
-def kernel_factor(likelihood, cfg: DictConfig) -> int | None:
+def kernel_factor(likelihood: VoxelLikelihood | SubvoxelLikelihood, cfg: DictConfig) -> int | None:
     """The likelihood's lattice factor where ``backbone.energy_kernel`` runs the compiled energy
     kernel on this machine, else None (the PyTorch path)."""
     return likelihood.lattice_factor if use_kernel(cfg.backbone.energy_kernel, cfg.backbone.device) else None

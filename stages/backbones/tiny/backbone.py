@@ -131,7 +131,8 @@ class TinyBackbone(Backbone):
         return Conditioning(stack("proj"), stack("tokens"), stack("glob"))
 
     def velocity(self, x: Latent, t: torch.Tensor, cond: Conditioning, cfg_strength: float = 0.0,
-                 cfg_interval: tuple[float, float] = (0.0, 1.0), return_attention: bool = False):
+                 cfg_interval: tuple[float, float] = (0.0, 1.0), return_attention: bool = False
+                 ) -> Latent | tuple[Latent, list[torch.Tensor]]:
         """Shape velocity with CFG batched as one forward pass of 2B when active."""
         shape = x["shape"]
         B = shape.shape[0]

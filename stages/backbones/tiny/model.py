@@ -11,13 +11,18 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass, asdict, field
-from typing import Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from stages.backbones.base import grid_to_tokens, tokens_to_grid
+
+if TYPE_CHECKING:
+    from collections.abc import Hashable
+
+    from torch.autograd.function import FunctionCtx
 
 
 @dataclass
@@ -85,6 +90,7 @@ class ResBlock3d(nn.Module):
                                   _gn(c), nn.SiLU(), Conv3d(c, c, 3, padding=1))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """The input plus its two convolutions: a residual correction, which keeps deep stacks trainable."""
         return x + self.body(x)
 
 
@@ -152,6 +158,8 @@ class ImageEncoder(nn.Module):
                                   nn.Conv2d(96, w, 4, stride=2, padding=1), nn.GELU())
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Views (B, 8, H, W) -> the stem's feature map (B, feat, H/2, W/2), which the latent tokens
+        sample by projection, and the image tokens (B, H/8 * W/8, width) cross-attention reads."""
         fmap = self.stem(x)
         tokens = self.down(fmap).flatten(2).transpose(1, 2)
         return fmap, tokens
@@ -287,12 +295,15 @@ class _FrozenOneDNNLinear(torch.autograd.Function):
     layer. oneDNN's operator has no backward of its own."""
 
     @staticmethod
-    def forward(ctx, h: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    def forward(ctx: FunctionCtx, h: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+        """``h weight^T + bias`` through oneDNN; the weight is kept for the input's gradient."""
         ctx.save_for_backward(weight)
         return _onednn_linear(h, weight, bias)
 
     @staticmethod
-    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None, None]:
+    def backward(ctx: FunctionCtx, grad: torch.Tensor) -> tuple[torch.Tensor, None, None]:
+        """The input's gradient, the output's gradient times the weight (a oneDNN linear layer of the
+        transposed weight); the frozen weight and bias get none."""
         (weight,) = ctx.saved_tensors
         return _onednn_linear(grad.contiguous(), weight.t().contiguous(), None), None, None
 
@@ -327,13 +338,17 @@ class _FrozenOneDNNConv3d(torch.autograd.Function):
     of the operator chooses its slower path at batch 1, as its forward would."""
 
     @staticmethod
-    def forward(ctx, h: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, padding: tuple) -> torch.Tensor:
+    def forward(ctx: FunctionCtx, h: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None,
+                padding: tuple) -> torch.Tensor:
+        """The stride-1 convolution through oneDNN; the kernel and padding are kept for the input's gradient."""
         ctx.save_for_backward(weight)
         ctx.padding = padding
         return torch.mkldnn_convolution(h, weight, bias, padding, (1, 1, 1), (1, 1, 1), 1)
 
     @staticmethod
-    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None, None, None]:
+    def backward(ctx: FunctionCtx, grad: torch.Tensor) -> tuple[torch.Tensor, None, None, None]:
+        """The input's gradient, the output's gradient convolved through oneDNN with the kernel flipped
+        and channel-transposed, padded by k - 1 - p; the weight, bias and padding get none."""
         (weight,) = ctx.saved_tensors
         adjoint = weight.flip(2, 3, 4).transpose(0, 1).contiguous()
         padding = tuple(k - 1 - p for k, p in zip(weight.shape[2:], ctx.padding))
@@ -426,7 +441,10 @@ class DiTBlock(nn.Module):
         nn.init.zeros_(self.ada[1].weight)
         nn.init.zeros_(self.ada[1].bias)
 
-    def forward(self, x, c, cond: "Conditioning", want_weights: bool):
+    def forward(self, x: torch.Tensor, c: torch.Tensor, cond: "Conditioning",
+                want_weights: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Tokens x (B, N, W) through the block, modulated by the time-and-view vector c (B, W), and
+        the cross-attention's head-averaged weights when ``want_weights`` (else None)."""
         s1, b1, g1, s2, b2, g2 = self.ada(c)[:, None].chunk(6, dim=-1)
         h = self.norm1(x) * (1 + s1) + b1
         x = x + g1 * token_self_attention(self.attn, h, self.onednn)
@@ -450,7 +468,7 @@ class Conditioning:
     glob: torch.Tensor
     memo: dict = field(default_factory=dict, repr=False, compare=False)
 
-    def cached(self, key, compute: Callable[[], object]):
+    def cached(self, key: Hashable, compute: Callable[[], object]) -> Any:
         """``compute()``, kept under ``key`` and returned again on later calls without autograd
         (values that depend only on this conditioning and fixed weights: at batch 30 the six
         blocks' key-value projections of the image tokens were 10 % of an unguided step). With
@@ -462,7 +480,7 @@ class Conditioning:
             self.memo[key] = compute()
         return self.memo[key]
 
-    def index(self, idx) -> "Conditioning":
+    def index(self, idx: torch.Tensor | slice | list[int]) -> "Conditioning":
         """Sub-batch."""
         return Conditioning(self.proj[idx], self.tokens[idx], self.glob[idx])
 
@@ -530,7 +548,8 @@ class FlowDiT(nn.Module):
         g = x.view(B, n, n, n, C, P, P, P).permute(0, 4, 1, 5, 2, 6, 3, 7)
         return grid_to_tokens(g.reshape(B, C, n * P, n * P, n * P))
 
-    def encode_condition(self, rgb, mask, pointmap, K, world_to_cam) -> Conditioning:
+    def encode_condition(self, rgb: torch.Tensor, mask: torch.Tensor, pointmap: torch.Tensor, K: torch.Tensor,
+                         world_to_cam: torch.Tensor) -> Conditioning:
         """Camera-aware conditioning for views already resized to cfg.image."""
         valid = torch.isfinite(pointmap).all(dim=1, keepdim=True).float()
         xyz = torch.nan_to_num(pointmap, nan=0.0) * valid
@@ -566,7 +585,8 @@ class FlowDiT(nn.Module):
         return Conditioning(self.null_proj.expand(batch, -1, -1), self.null_tokens.expand(batch, -1, -1),
                             torch.cat([self.null_glob, torch.zeros(1, 3, device=self.null_glob.device)], -1).expand(batch, W + 3))
 
-    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: Conditioning, want_weights: bool = False):
+    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: Conditioning, want_weights: bool = False
+                ) -> torch.Tensor | tuple[torch.Tensor, list[torch.Tensor | None]]:
         """Velocity tokens (B, L^3, C) for latent tokens x at time t in [0, 1] (scaled x1000 inside)."""
         h = self.x_in(self.patchify(x)) + self.pos + cond.proj
         c = self.t_mlp(timestep_embedding(t * 1000.0, self.cfg.width)) + self.g_mlp(cond.glob)

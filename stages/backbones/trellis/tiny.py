@@ -3,7 +3,12 @@ with the released classes at tiny sizes (latent 8^3 x 8, grid 32^3, 2 blocks of 
 the tiny random DINOv2 stand-in loaded through torch.hub. Tests only."""
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from stages.backbones.upstream import TINY_HUB
+
+if TYPE_CHECKING:
+    from torch import nn
 
 COND_WIDTH = 32
 
@@ -19,7 +24,7 @@ def configs() -> dict[str, dict]:
             "encoder": {"name": "SparseStructureEncoder", "args": {**vae, "in_channels": 1, "channels": [8, 8, 16]}}}
 
 
-def image_encoder():
+def image_encoder() -> nn.Module:
     """The tiny DINOv2 stand-in (random weights)."""
     import torch
 

@@ -33,13 +33,13 @@ class TinyDinov2(nn.Module):
         return {"x_norm_clstoken": normed[:, 0], "x_norm_regtokens": normed[:, 1:first_patch],
                 "x_norm_patchtokens": normed[:, first_patch:], "x_prenorm": prenorm}
 
-    def forward(self, x: torch.Tensor, is_training: bool = False):
+    def forward(self, x: torch.Tensor, is_training: bool = False) -> dict[str, torch.Tensor] | torch.Tensor:
         """The feature dict with ``is_training`` (as DINOv2), else the class token."""
         features = self.forward_features(x)
         return features if is_training else features["x_norm_clstoken"]
 
 
-def dinov2_tiny(pretrained: bool = False, **kwargs) -> TinyDinov2:
+def dinov2_tiny(pretrained: bool = False, **kwargs: int) -> TinyDinov2:
     """The tiny random DINOv2 stand-in (it has no pretrained weights)."""
     if pretrained:
         raise ValueError("the tiny test DINOv2 has no pretrained weights")
