@@ -16,7 +16,10 @@ import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -25,60 +28,92 @@ import torch  # noqa: E402
 import stages.methods.base as method_base  # noqa: E402
 from stages.methods.sampler import euler_sample  # noqa: E402
 
+if TYPE_CHECKING:
+    from omegaconf import DictConfig
+
+    from stages.backbones.base import Latent
+    from stages.methods.sampler import StepHook, VelocityFn
+
 BACKBONES = ("sam3d", "trellis")
 
 
 class StepTimer:
-    """Times every Euler step and the peak GPU memory of every sampling run, by method."""
+    """Times every Euler step and, on CUDA, the peak GPU memory of every sampling run, by method."""
 
-    def __init__(self) -> None:
+    def __init__(self, cuda: bool = True) -> None:
+        """``cuda``: synchronise around each step and record peak GPU memory (off: CPU wall time only)."""
+        self.cuda = cuda
         self.steps: dict[str, list[float]] = {}
         self.peak_gib: dict[str, float] = {}
 
-    def sample(self, velocity_fn, x, grid, start_index=0, progress=True, desc="sampling"):
-        """``euler_sample`` with each step's velocity timed (CUDA synchronised)."""
-        def timed(x, t, step):
+    def _synchronise(self) -> None:
+        """Wait for the GPU's queued work, so that a step's time is its own."""
+        if self.cuda:
             torch.cuda.synchronize()
+
+    def sample(self, velocity_fn: VelocityFn, x: Latent, grid: torch.Tensor, start_index: int = 0,
+               progress: bool = True, desc: str = "sampling", after_step: StepHook | None = None) -> Latent:
+        """``euler_sample`` (same signature) with each step's velocity timed."""
+        def timed(x: Latent, t: torch.Tensor, step: int) -> Latent:
+            self._synchronise()
             start = time.perf_counter()
             out = velocity_fn(x, t, step)
-            torch.cuda.synchronize()
+            self._synchronise()
             self.steps.setdefault(desc, []).append(time.perf_counter() - start)
             return out
 
-        torch.cuda.reset_peak_memory_stats()
-        out = euler_sample(timed, x, grid, start_index, progress, desc=desc)
-        self.peak_gib[desc] = max(self.peak_gib.get(desc, 0.0), torch.cuda.max_memory_allocated() / 2 ** 30)
+        if self.cuda:
+            torch.cuda.reset_peak_memory_stats()
+        out = euler_sample(timed, x, grid, start_index, progress, desc=desc, after_step=after_step)
+        if self.cuda:
+            self.peak_gib[desc] = max(self.peak_gib.get(desc, 0.0), torch.cuda.max_memory_allocated() / 2 ** 30)
         return out
 
 
-def compose(backbone: str, folder: str, args: argparse.Namespace, outputs: Path):
-    """The experiment's config: one synthetic30 object, ``ours`` and its prior, no tracking."""
+@contextmanager
+def timing(timer: StepTimer) -> Iterator[StepTimer]:
+    """The methods' sampler replaced by ``timer.sample`` while the block runs, restored after."""
+    original = method_base.euler_sample
+    method_base.euler_sample = timer.sample
+    try:
+        yield timer
+    finally:
+        method_base.euler_sample = original
+
+
+def compose(backbone: str, folder: str, args: argparse.Namespace, outputs: Path, device: str = "cuda",
+            extra: Sequence[str] = ()) -> DictConfig:
+    """The experiment's config: one synthetic30 object, ``ours`` and its prior, no tracking
+    (``extra`` overrides after these: the CPU test's tiny instances)."""
     from hydra import compose as hydra_compose
     from hydra import initialize_config_dir
 
     from pipeline.config import CONF_DIR
 
-    overrides = [f"backbone={backbone}", f"backbone.weights={folder}", "backbone.device=cuda",
+    overrides = [f"backbone={backbone}", f"backbone.weights={folder}", f"backbone.device={device}",
                  f"backbone.dtype={args.dtype}", "dataset=synthetic30", "dataset.num_objects=1", "method=ours",
-                 f"sampler.steps={args.steps}", "tracking.enabled=false", f"paths.outputs={outputs / backbone}"]
+                 f"sampler.steps={args.steps}", "tracking.enabled=false", f"paths.outputs={outputs / backbone}",
+                 *extra]
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
         return hydra_compose("config", overrides=overrides)
 
 
-def check(backbone: str, folder: str, args: argparse.Namespace, outputs: Path) -> list[str]:
-    """Run one backbone; the report lines."""
+def check(backbone: str, folder: str, args: argparse.Namespace, outputs: Path, device: str = "cuda",
+          extra: Sequence[str] = ()) -> list[str]:
+    """Run one backbone; the report lines (on a device other than CUDA, without GPU memory)."""
     from pipeline.experiment import Experiment
 
-    timer = StepTimer()
-    method_base.euler_sample = timer.sample
-    experiment = Experiment(compose(backbone, folder, args, outputs), progress=False)
-    outcome = experiment.run()
-    lines = [f"{backbone}: {torch.cuda.get_device_name(0)}, dtype {args.dtype}, {args.steps} steps, "
-             f"object {outcome.rows[0]['object']}"]
+    cuda = device == "cuda"
+    with timing(StepTimer(cuda)) as timer:
+        experiment = Experiment(compose(backbone, folder, args, outputs, device, extra), progress=False)
+        outcome = experiment.run()
+    where = torch.cuda.get_device_name(0) if cuda else device
+    lines = [f"{backbone}: {where}, dtype {args.dtype}, {args.steps} steps, object {outcome.rows[0]['object']}"]
     for name, cd in (("prior", outcome.prior_rows[0]["cd"]), ("ours", outcome.rows[0]["cd"])):
         steps = timer.steps[name]
+        memory = f"  peak GPU memory {timer.peak_gib[name]:.2f} GiB" if cuda else ""
         lines.append(f"  {name:6s} CD x1e3 {cd:.3f}  step median {statistics.median(steps):.3f} s, first "
-                     f"{steps[0]:.3f} s, total {sum(steps):.1f} s  peak GPU memory {timer.peak_gib[name]:.2f} GiB")
+                     f"{steps[0]:.3f} s, total {sum(steps):.1f} s{memory}")
         lines.append("         per step (s): " + " ".join(f"{s:.3f}" for s in steps))
     return lines
 
