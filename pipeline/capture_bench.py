@@ -23,26 +23,26 @@ from __future__ import annotations
 import dataclasses
 import json
 import statistics
-import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import hydra
 import numpy as np
 import torch
 import trimesh
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from pipeline import config as _config  # noqa: F401  (registers ${repo_root:})
 from pipeline.cache import write_report
 from pipeline.capture_graph import RESULT, capture_graph
 from pipeline.experiment import Experiment
-from pipeline.validate import check_number
+from pipeline.validate import bad_input_exits, check_number, check_range, validate
 from stages.capture.io import GROUND_TRUTH_FILE, read_ground_truth
 from stages.capture.report import chamfer_to_truth
 from stages.capture.simulate import CaptureSettings, settings_from_config, simulate_capture
 from stages.capture_result import CaptureResult
-from stages.datasets.unseen import unseen_meshes
+from stages.datasets.unseen import UNSEEN, unseen_meshes
 
 PRIOR = f"{RESULT}_prior"
 
@@ -56,12 +56,35 @@ def captures_current(folder: Path, settings: CaptureSettings, seed: int) -> bool
     return info.get("seed") == seed and info.get("settings") == json.loads(json.dumps(dataclasses.asdict(settings)))
 
 
+def check_meshes(names: Any) -> list[str]:
+    """The benchmark's mesh names, refused (naming ``bench.meshes``) unless they are a non-empty
+    list of distinct unseen meshes: an empty list would read every capture left in the folder,
+    and a name given twice would score its capture once."""
+    known = sorted(UNSEEN)
+    if not isinstance(names, (list, ListConfig)) or not names:
+        raise ValueError(f"bench.meshes={names!r}: give a non-empty list of unseen meshes from {known}")
+    names = list(names)
+    unknown = sorted({str(n) for n in names} - set(known))
+    if unknown:
+        raise ValueError(f"bench.meshes: unknown meshes {unknown}; choose from {known}")
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:
+        raise ValueError(f"bench.meshes: {repeated} listed more than once")
+    return names
+
+
+def check_targets(targets: DictConfig) -> None:
+    """Refuse targets no capture can meet, naming the key: a residual fraction or Chamfer ratio
+    that is not positive, a silhouette IoU outside (0, 1]."""
+    check_number("bench.targets.residual_fraction", targets.residual_fraction, positive=True)
+    check_number("bench.targets.chamfer_ratio", targets.chamfer_ratio, positive=True)
+    check_number("bench.targets.silhouette_iou", targets.silhouette_iou, positive=True)
+    check_range("bench.targets.silhouette_iou", targets.silhouette_iou, 0.0, 1.0)
+
+
 def simulate_all(names: list[str], root: Path, settings: CaptureSettings, seed: int) -> None:
     """Simulate the captures of the named unseen meshes that are missing or out of date."""
     meshes = unseen_meshes()
-    unknown = sorted(set(names) - set(meshes))
-    if unknown:
-        raise ValueError(f"bench.meshes: unknown meshes {unknown}; choose from {sorted(meshes)}")
     for index, name in enumerate(names):
         if not captures_current(root / name, settings, seed + index):
             simulate_capture(meshes[name], root / name, settings, seed=seed + index, overwrite=True)
@@ -136,31 +159,39 @@ def to_markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _settings(b: DictConfig) -> CaptureSettings:
-    """The simulator's settings of the benchmark; its own bad values end the run naming the key
-    (exit 2) before any capture is simulated."""
+def check_bench(cfg: DictConfig) -> tuple[list[str], CaptureSettings]:
+    """The meshes and simulator settings of the benchmark, after refusing (naming the key) every
+    bad value of the run's config, the capture graph's settings and the benchmark's own, before
+    any capture is simulated."""
+    b = cfg.bench
+    if not cfg.summary.prior_baseline:
+        raise ValueError("summary.prior_baseline=false: the capture benchmark compares with the prior's branch; "
+                         "keep it true")
+    validate(cfg)
+    capture_graph(cfg)
+    check_number("bench.seed", b.seed, 0, integer=True)
+    check_number("bench.num_points", b.num_points, 1, integer=True)
+    check_targets(b.targets)
+    names = check_meshes(b.meshes)
     try:
-        check_number("bench.seed", b.seed, 0, integer=True)
-        check_number("bench.num_points", b.num_points, 1, integer=True)
-        return settings_from_config(OmegaConf.to_container(b.capture, resolve=True))
+        settings = settings_from_config(OmegaConf.to_container(b.capture, resolve=True))
     except ValueError as exc:
-        message = str(exc) if str(exc).startswith("bench.") else f"bench.capture: {exc}"
-        print(f"error: {message}", file=sys.stderr)
-        raise SystemExit(2) from None
+        raise ValueError(f"bench.capture: {exc}") from None
+    return names, settings
 
 
 @hydra.main(config_path="../conf", config_name="capture_bench", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     """Simulate, reconstruct, score, write and print."""
-    torch.set_num_threads(cfg.threads)
     b = cfg.bench
-    if not cfg.summary.prior_baseline:
-        raise SystemExit("error: the capture benchmark compares with the prior's branch: keep summary.prior_baseline=true")
+    with bad_input_exits():
+        names, settings = check_bench(cfg)
+        torch.set_num_threads(cfg.threads)
     root = Path(b.captures)
-    settings = _settings(b)
-    simulate_all(list(b.meshes), root, settings, int(b.seed))
+    simulate_all(names, root, settings, int(b.seed))
     start = time.perf_counter()
-    experiment = Experiment(cfg, graph=capture_graph(cfg))
+    with bad_input_exits():
+        experiment = Experiment(cfg, graph=capture_graph(cfg))
     ex = experiment.executor
     ex.run()
     rows = [score_capture(root / spec.object_id, ex.artifact(RESULT, i), ex.artifact(PRIOR, i), int(b.num_points))

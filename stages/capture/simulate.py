@@ -734,13 +734,67 @@ def _tuples(value: object) -> object:
     return tuple(_tuples(v) for v in value) if isinstance(value, list) else value
 
 
+def _is_number(value: object) -> bool:
+    """A finite real number that is not a bool (which Python counts as an int)."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _expected(default: object) -> str | None:
+    """What a setting whose default is ``default`` must be, phrased for a message (None: a nested
+    dataclass or a value with no required kind)."""
+    if isinstance(default, bool):
+        return "true or false"
+    if isinstance(default, int):
+        return "an integer"
+    if isinstance(default, float):
+        return "a finite number"
+    if isinstance(default, str):
+        return "a string"
+    if isinstance(default, tuple):
+        return f"{len(default)} finite numbers"
+    return None
+
+
+def _fits(value: object, default: object) -> bool:
+    """Whether ``value`` is of the kind of ``default``: an integer (not a bool) for an int, any
+    finite number for a float, a bool for a bool, as many finite numbers for a tuple."""
+    if isinstance(default, bool):
+        return isinstance(value, bool)
+    if isinstance(default, int):
+        return isinstance(value, int) and not isinstance(value, bool)
+    if isinstance(default, float):
+        return _is_number(value)
+    if isinstance(default, str):
+        return isinstance(value, str)
+    if isinstance(default, tuple):
+        return isinstance(value, tuple) and len(value) == len(default) and all(map(_is_number, value))
+    return True
+
+
+def _check_kinds(cls: type, values: Mapping, prefix: str) -> None:
+    """ValueError naming the first setting that is not of its default's kind: a string, a
+    fractional view count or a pair of the wrong length would otherwise fail inside the checks
+    with Python's own message (or, for a count, part way through drawing the capture)."""
+    for f in dataclasses.fields(cls):
+        if f.name not in values:
+            continue
+        default = f.default_factory() if f.default is dataclasses.MISSING else f.default
+        if default is None:  # principal_point: None or an (x, y) pair
+            default = (0.0, 0.0) if values[f.name] is not None else None
+        if not _fits(values[f.name], default):
+            raise ValueError(f"{prefix}{f.name} must be {_expected(default)}, got {values[f.name]!r}")
+
+
 def _known(cls: type, config: Mapping, prefix: str) -> dict:
-    """The mapping's values as ``cls``'s fields (lists as tuples); ValueError naming unknown keys."""
+    """The mapping's values as ``cls``'s fields (lists as tuples); ValueError naming unknown keys
+    and values of the wrong kind."""
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(config) - names)
     if unknown:
         raise ValueError(f"unknown setting(s) {[prefix + k for k in unknown]}; known: {sorted(names)}")
-    return {k: _tuples(v) for k, v in config.items()}
+    values = {k: _tuples(v) for k, v in config.items()}
+    _check_kinds(cls, values, prefix)
+    return values
 
 
 def settings_from_config(config: Mapping) -> CaptureSettings:

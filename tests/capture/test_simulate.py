@@ -250,6 +250,32 @@ def test_unknown_settings_are_refused_naming_them():
         settings_from_config({"colour": 1})
 
 
+@pytest.mark.parametrize("change, message", [
+    ({"views": "abc"}, "views must be an integer, got 'abc'"),
+    ({"views": 2.5}, "views must be an integer, got 2.5"),
+    ({"width": True}, "width must be an integer, got True"),
+    ({"focal": "wide"}, "focal must be a finite number, got 'wide'"),
+    ({"focal": float("nan")}, "focal must be a finite number, got nan"),
+    ({"size_range": [0.1]}, r"size_range must be 2 finite numbers, got \(0.1,\)"),
+    ({"background": [1, 1, "x"]}, "background must be 3 finite numbers"),
+    ({"principal_point": 5}, "principal_point must be 2 finite numbers, got 5"),
+    ({"depth_format": 7}, "depth_format must be a string, got 7"),
+    ({"sensor": {"quantization": 3}}, "sensor.quantization must be a string, got 3"),
+    ({"sensor": {"hole_radius_px": [2.0, "x"]}}, "sensor.hole_radius_px must be 2 finite numbers"),
+])
+def test_settings_of_the_wrong_kind_are_refused_naming_them(change, message):
+    """Before, these raised Python's own TypeError inside the checks (or for a fractional view
+    count, part way through drawing the capture)."""
+    with pytest.raises(ValueError, match=message):
+        settings_from_config(change)
+
+
+def test_settings_of_the_right_kind_are_taken_as_given():
+    settings = settings_from_config({"focal": 300, "principal_point": [160, 120], "sensor": {"depth_step": 1}})
+    assert settings.focal == 300 and settings.principal_point == (160, 120) and settings.sensor.depth_step == 1
+    assert settings_from_config({"principal_point": None}).principal_point is None
+
+
 def test_config_defaults_equal_the_dataclass_defaults():
     from omegaconf import OmegaConf
 
