@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import re
 from abc import ABC, abstractmethod
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -122,6 +123,29 @@ def _existing_dir(root: str | Path | None) -> Path:
     return path
 
 
+def selected_names(objects: object) -> list[str] | None:
+    """``dataset.objects`` as a list of distinct names (None: every object), refused naming the
+    key otherwise. A folder named by digits is asked for as a number (Hydra reads
+    ``dataset.objects=[1,2]`` as integers), so integers are taken as their digits; a string is
+    refused (it would be read letter by letter), as are an empty list (it would select every
+    object), names given twice and values that are no name (``2.50`` or ``true``: quote them)."""
+    if objects is None:
+        return None
+    if isinstance(objects, str) or not isinstance(objects, Sequence):
+        raise ValueError(f"dataset.objects={objects!r}: give a list of object names, e.g. dataset.objects=[{objects}]")
+    if not objects:
+        raise ValueError("dataset.objects=[]: selects no object; leave it null (the default) for every object")
+    for name in objects:
+        if not isinstance(name, (str, int)) or isinstance(name, bool):
+            raise ValueError(f"dataset.objects: {name!r} is not an object name; quote a name that reads as a "
+                             "number or a switch, e.g. dataset.objects=['2.50']")
+    names = [str(name) for name in objects]
+    repeated = sorted({name for name in names if names.count(name) > 1})
+    if repeated:
+        raise ValueError(f"dataset.objects: {repeated} listed more than once")
+    return names
+
+
 @dataclass
 class Dataset(ABC):
     """A set of objects, selected by ``objects`` then cut to the first ``num_objects``.
@@ -150,6 +174,7 @@ class Dataset(ABC):
     def __post_init__(self) -> None:
         check_up(self.up, "dataset.up")
         check_extent(self.extent, "dataset.extent")
+        self.objects = selected_names(self.objects)
 
     @abstractmethod
     def all_objects(self) -> list[ObjectSpec]:

@@ -220,6 +220,35 @@ def test_naming_objects_is_enough_to_select_them():
     assert [s.object_id for s in instantiate(cfg.dataset).load()] == sorted(chosen)
 
 
+def test_folders_named_by_digits_are_selected_by_number(tmp_path):
+    """Hydra reads ``dataset.objects=[1,2]`` as integers; before, no folder matched them."""
+    from hydra.utils import instantiate
+
+    for name in ("1", "2", "07"):
+        (tmp_path / name).mkdir()
+        trimesh.creation.box().export(tmp_path / name / "box.ply")
+    cfg = compose_config(["dataset=mesh_folder", f"dataset.root={tmp_path}", "dataset.objects=[2,1]"])
+    assert [s.object_id for s in instantiate(cfg.dataset, _convert_="all").load()] == ["1", "2"]
+    cfg = compose_config(["dataset=mesh_folder", f"dataset.root={tmp_path}", "dataset.objects=[07]"])
+    assert [s.object_id for s in instantiate(cfg.dataset, _convert_="all").load()] == ["07"]
+
+
+@pytest.mark.parametrize("selection, message", [
+    ("[]", r"dataset\.objects=\[\]: selects no object; leave it null"),
+    ("00_alarm_clock", r"dataset\.objects='00_alarm_clock': give a list of object names"),
+    ("[00_alarm_clock,03_bottle,00_alarm_clock]", r"dataset\.objects: \['00_alarm_clock'\] listed more than once"),
+    ("[2.50]", r"dataset\.objects: 2\.5 is not an object name; quote a name"),
+    ("[true]", r"dataset\.objects: True is not an object name"),
+])
+def test_selections_that_name_no_clear_set_of_objects_are_refused(selection, message):
+    """Before, an empty list selected every object, a name without brackets was read letter by
+    letter ('unknown objects: ['0', '0', ...]') and a repeated name was kept once."""
+    from pipeline.validate import validate
+
+    with pytest.raises(ValueError, match=message):
+        validate(compose_config(["dataset.mesh_resolution=16", f"dataset.objects={selection}"]))
+
+
 def test_synthetic30_bounds():
     assert len(synthetic30(30)) == 30
     with pytest.raises(ValueError, match="num_objects"):
