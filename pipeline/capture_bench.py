@@ -167,16 +167,16 @@ def check_bench(cfg: DictConfig) -> tuple[list[str], CaptureSettings]:
     if not cfg.summary.prior_baseline:
         raise ValueError("summary.prior_baseline=false: the capture benchmark compares with the prior's branch; "
                          "keep it true")
-    validate(cfg)
-    capture_graph(cfg)
     check_number("bench.seed", b.seed, 0, integer=True)
     check_number("bench.num_points", b.num_points, 1, integer=True)
     check_targets(b.targets)
-    names = check_meshes(b.meshes)
+    names = check_meshes(b.meshes)  # before the run's config, whose dataset.objects they are
     try:
         settings = settings_from_config(OmegaConf.to_container(b.capture, resolve=True))
     except ValueError as exc:
         raise ValueError(f"bench.capture: {exc}") from None
+    validate(cfg)
+    capture_graph(cfg)
     return names, settings
 
 
