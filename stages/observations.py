@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -50,10 +51,11 @@ def background_rays(depth: np.ndarray, camera: Camera, stride: int) -> tuple[np.
     return np.broadcast_to(camera.center, d.shape).copy(), d
 
 
-def from_views(depths: np.ndarray, cameras: list[Camera], indices: list[int], depth_noise: float = 0.0,
-               pixel_stride: int = 1, seed: int = 0, background: bool = False) -> RaySet:
+def from_views(depths: np.ndarray | Sequence[np.ndarray], cameras: list[Camera], indices: list[int],
+               depth_noise: float = 0.0, pixel_stride: int = 1, seed: int = 0, background: bool = False) -> RaySet:
     """Back-project the visible depth of the chosen views, each point keeping its camera origin;
-    with ``background``, also the rays of pixels that saw nothing."""
+    with ``background``, also the rays of pixels that saw nothing. The views may differ in size
+    (a list of depth maps: two sensors of one object)."""
     if pixel_stride < 1:
         raise ValueError(f"render.pixel_stride must be >= 1, got {pixel_stride}")
     rng = np.random.default_rng(seed)
@@ -132,11 +134,9 @@ def _read_observation(path: Path) -> RaySet:
         cams.append(_view_camera(view, depth.shape, k))
         depths.append(depth)
         invalid += bad
-    if len({d.shape for d in depths}) > 1:
-        raise ValueError(f"depth views have different sizes {sorted({d.shape for d in depths})}")
     if not any((d > 0).any() for d in depths):
         raise ValueError(f"none of its {len(depths)} depth views has a reading (every pixel is 0 or invalid)")
-    rays = from_views(np.stack(depths), cams, list(range(len(cams))))
+    rays = from_views(depths, cams, list(range(len(cams))))
     rays.dropped_invalid_depth = invalid
     return rays
 

@@ -156,6 +156,28 @@ def test_invalid_depth_pixels_are_counted_and_a_mostly_invalid_view_is_refused(t
         load_user_observation(worse)
 
 
+def test_depth_views_of_different_sizes_are_read_each_with_its_camera(tmp_path):
+    """Two sensors of one object need not share an image size; before, such a file was refused
+    ("depth views have different sizes")."""
+    from stages.observations import load_user_observation
+
+    views = []
+    for name, (h, w), pose_z in (("small", (24, 32), -1.5), ("large", (48, 64), 1.5)):
+        np.save(tmp_path / f"{name}.npy", np.full((h, w), 1.5))
+        pose = np.eye(4)
+        pose[:3, 3] = [0, 0, pose_z]
+        if pose_z > 0:
+            pose[:3, :3] = np.diag([1.0, -1.0, -1.0])  # facing back towards the origin
+        views.append({"depth": f"{name}.npy", "K": [[30, 0, w / 2], [0, 30, h / 2], [0, 0, 1]],
+                      "cam_to_world": pose.tolist()})
+        (tmp_path / f"{name}.json").write_text(json.dumps({"views": views[-1:]}))
+    (tmp_path / "both.json").write_text(json.dumps({"views": views}))
+    small, large, both = (load_user_observation(tmp_path / f"{n}.json") for n in ("small", "large", "both"))
+    assert len(small) == 24 * 32 and len(large) == 48 * 64 and len(both) == len(small) + len(large)
+    assert np.array_equal(both.points, np.concatenate([small.points, large.points]))
+    assert np.array_equal(both.origins[-1], [0, 0, 1.5])
+
+
 def _view(**changes: object) -> dict:
     pose = np.eye(4)
     pose[:3, 3] = [0, 0, -1.5]
