@@ -182,3 +182,15 @@ def test_ablation_files_are_global_sweeps():
     for path in (CONF_DIR / "ablation").glob("*.yaml"):
         text = Path(path).read_text()
         assert "@package _global_" in text and "MULTIRUN" in text, path.name
+
+
+def test_help_says_what_the_program_is_and_lists_the_groups():
+    """`python -m pipeline --help` opened with Hydra's own "__main__ is powered by Hydra"."""
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-m", "pipeline", "--help"], cwd=CONF_DIR.parent, capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.startswith("obsguide: guided image-to-3D sampling") and "powered by Hydra" not in done.stdout
+    assert "method: matching_cond, mv, mv_matching_cond, ours, ours_mv, prior, spacecontrol, tto" in done.stdout
