@@ -17,7 +17,7 @@ defaults:
   - debug: null
 
 seed: 0
-threads: 2
+threads: ${usable_cpus:}   # torch's CPU threads: every CPU this process may use (its affinity, a container's quota)
 perceptual_reference_mb: 3000  # memory for the ground truth's perceptual features of views that a later run of this
                                # process scores again (a sweep's rows; ~86 MB per object); 0 keeps none. Results do not change
 paths:

@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import ctypes
+import math
+import os
 import sys
 from functools import lru_cache
 from pathlib import Path
@@ -12,13 +14,40 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 CONF_DIR = REPO_ROOT / "conf"
 
 
+CGROUP_CPU_MAX = Path("/sys/fs/cgroup/cpu.max")
+"""A cgroup v2 CPU quota (``<quota> <period>`` or ``max <period>``): a container's ``--cpus``."""
+
+
+def cgroup_cpu_quota(path: Path = CGROUP_CPU_MAX) -> int | None:
+    """The CPUs a cgroup v2 quota grants (rounded up; None without a quota or a readable file)."""
+    try:
+        fields = path.read_text().split()
+    except OSError:
+        return None
+    if len(fields) != 2 or fields[0] == "max" or not all(f.isdigit() for f in fields) or int(fields[1]) == 0:
+        return None
+    return max(1, math.ceil(int(fields[0]) / int(fields[1])))
+
+
+def usable_cpus(quota_path: Path = CGROUP_CPU_MAX) -> int:
+    """The CPUs this process may use: its affinity set, capped by a cgroup CPU quota, so that
+    the default thread count uses a larger machine's cores without oversubscribing a container
+    whose quota is smaller than the cores it sees."""
+    count = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    quota = cgroup_cpu_quota(quota_path)
+    return max(1, min(count, quota) if quota else count)
+
+
 def register_resolvers() -> None:
     """``${repo_root:}`` resolves to the absolute repository root (outputs live under it);
-    ``${mul:a,b}`` to the product a * b (a table's weights on another scale)."""
+    ``${mul:a,b}`` to the product a * b (a table's weights on another scale);
+    ``${usable_cpus:}`` to the CPUs this process may use (the default ``threads``)."""
     if not OmegaConf.has_resolver("repo_root"):
         OmegaConf.register_new_resolver("repo_root", lambda: str(REPO_ROOT))
     if not OmegaConf.has_resolver("mul"):
         OmegaConf.register_new_resolver("mul", lambda a, b: float(a) * float(b))
+    if not OmegaConf.has_resolver("usable_cpus"):
+        OmegaConf.register_new_resolver("usable_cpus", usable_cpus)
 
 
 register_resolvers()

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import hydra
 import numpy as np
+import torch
 import trimesh
 from omegaconf import DictConfig, open_dict
 from PIL import Image, ImageDraw, ImageFont
@@ -74,6 +75,7 @@ def main(cfg: DictConfig) -> None:
             cfg.dataset.num_objects = cfg.figure.objects
             cfg.summary.prior_baseline = True
         experiment = Experiment(cfg)
+    torch.set_num_threads(cfg.threads)
     outcome = experiment.run()
     ex, size = experiment.executor, cfg.figure.size
     method_decode = ex.graph.node(ex.graph.results[METHOD_PREFIX]).upstream["decode"]

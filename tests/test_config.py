@@ -194,3 +194,27 @@ def test_help_says_what_the_program_is_and_lists_the_groups():
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.startswith("obsguide: guided image-to-3D sampling") and "powered by Hydra" not in done.stdout
     assert "method: matching_cond, mv, mv_matching_cond, ours, ours_mv, prior, spacecontrol, tto" in done.stdout
+
+
+@pytest.mark.parametrize("text, quota", [("max 100000", None), ("150000 100000", 2), ("50000 100000", 1),
+                                         ("400000 100000", 4), ("garbage", None), ("100 0", None)])
+def test_a_cgroup_quota_caps_the_default_thread_count(text, quota, tmp_path):
+    """``threads`` was 2 whatever the machine; it now defaults to the CPUs the process may use,
+    a container's quota included (more threads than the quota grants only wait)."""
+    import os
+
+    from pipeline.config import cgroup_cpu_quota, usable_cpus
+
+    path = tmp_path / "cpu.max"
+    path.write_text(text + "\n")
+    assert cgroup_cpu_quota(path) == quota
+    affinity = len(os.sched_getaffinity(0))
+    assert usable_cpus(path) == (min(affinity, quota) if quota else affinity)
+    assert cgroup_cpu_quota(tmp_path / "absent") is None
+
+
+def test_the_default_thread_count_is_every_usable_cpu():
+    from pipeline.config import usable_cpus
+
+    assert compose_config([]).threads == usable_cpus() >= 1
+    assert compose_config(["threads=1"]).threads == 1
