@@ -333,15 +333,25 @@ def ablations() -> list[str]:
     return sorted(p.stem for p in (CONF_DIR / "ablation").glob("*.yaml"))
 
 
+def table_name(cfg: DictConfig) -> str:
+    """The table to build: ``table`` when given; else, with ``experiment`` given, the table of
+    that name (an own sweep's experiment: its runs grouped by what they vary; before, Table 2's
+    rows were built from it, every cell missing); else Table 2."""
+    if cfg.table:
+        return str(cfg.table)
+    return str(cfg.experiment) if cfg.experiment else "table2"
+
+
 def table_experiment(cfg: DictConfig) -> str:
     """The MLflow experiment a table reads: ``experiment`` when given, else the one the
     ablation of the table's name writes to (its ``tracking.experiment``), so that a report and
     the sweep that fills it cannot disagree. Any other name is refused, listing the choices."""
     if cfg.experiment:
         return cfg.experiment
-    path = CONF_DIR / "ablation" / f"{cfg.table}.yaml"
+    name = table_name(cfg)
+    path = CONF_DIR / "ablation" / f"{name}.yaml"
     if not path.is_file():
-        raise SystemExit(f"unknown table {cfg.table!r}: choose one of {', '.join(ablations())} (the sweep "
+        raise SystemExit(f"unknown table {name!r}: choose one of {', '.join(ablations())} (the sweep "
                          "`python -m pipeline +ablation=<name> -m` fills it), or name any other sweep's MLflow "
                          "experiment with experiment=<name>")
     return OmegaConf.load(path).tracking.experiment
@@ -395,9 +405,10 @@ def main(cfg: DictConfig) -> None:
         check_store_exists(uri)
     except FileNotFoundError as exc:
         raise SystemExit(f"error: {exc}") from None
-    table, perceptual = build(cfg.table, uri, experiment, cfg)
-    stem = cfg.experiment or cfg.table
-    md = write_all(cfg.table, table, perceptual, Path(cfg.paths.tables), stem)
+    name = table_name(cfg)
+    table, perceptual = build(name, uri, experiment, cfg)
+    stem = cfg.experiment or name
+    md = write_all(name, table, perceptual, Path(cfg.paths.tables), stem)
     print(md)
     print(f"written to {cfg.paths.tables}/{stem}.{{md,tex,csv,png}}")
 

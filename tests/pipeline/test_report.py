@@ -134,6 +134,18 @@ def test_a_table_reads_the_experiment_its_ablation_writes_to():
     assert table_experiment(compose_config(["table=seeds", "experiment=obsguide"], name="report")) == "obsguide"
 
 
+def test_an_experiment_named_without_a_table_gets_its_own_sweep_table():
+    """`python -m pipeline.report experiment=obsguide` built Table 2's rows from an own sweep's
+    runs (every cell missing); the table is now the experiment's, grouped by what it varies."""
+    from pipeline.report import table_name
+
+    own = compose_config(["experiment=obsguide"], name="report")
+    assert table_name(own) == "obsguide" and own.tables.get(table_name(own)) is None
+    assert table_name(compose_config([], name="report")) == "table2"
+    assert table_experiment(compose_config([], name="report")) == "table2"
+    assert table_name(compose_config(["table=table1", "experiment=mine"], name="report")) == "table1"
+
+
 def test_an_unknown_table_is_refused_listing_the_ablations():
     with pytest.raises(SystemExit, match=r"unknown table 'nope': choose one of cooldown, .*table2_subvoxel.*experiment=<name>"):
         table_experiment(compose_config(["table=nope"], name="report"))
