@@ -242,8 +242,15 @@ class GSO30(Dataset):
     name: str = "gso30"
 
     def all_objects(self) -> list[ObjectSpec]:
-        """The 30 GSO objects under ``root``."""
-        return gso30(self.root, self.extent, up=self.up)
+        """The GSO objects under ``root`` that the run uses: those ``objects`` names, else the
+        first ``num_objects``, else all 30; so a partial download serves a run that selects
+        what it holds (before, every one of the 30 had to be there)."""
+        names = GSO30_NAMES
+        if self.objects:
+            names = tuple(name for name in GSO30_NAMES if name in self.objects)
+        elif self.num_objects is not None:
+            names = GSO30_NAMES[: self.num_objects]
+        return gso30(self.root, self.extent, names=names, up=self.up)
 
 
 @dataclass

@@ -249,6 +249,27 @@ def test_selections_that_name_no_clear_set_of_objects_are_refused(selection, mes
         validate(compose_config(["dataset.mesh_resolution=16", f"dataset.objects={selection}"]))
 
 
+def test_a_partial_gso_download_serves_a_run_that_selects_what_it_holds(tmp_path):
+    """Before, dataset=gso30 needed all 30 folders, whatever dataset.objects or num_objects chose."""
+    from hydra.utils import instantiate
+
+    for name in ("alarm", "backpack", "teapot"):
+        (tmp_path / name / "meshes").mkdir(parents=True)
+        trimesh.creation.box().export(tmp_path / name / "meshes" / "model.obj")
+    chosen = compose_config(["dataset=gso30", f"dataset.root={tmp_path}", "dataset.objects=[teapot,alarm]"])
+    assert [s.object_id for s in instantiate(chosen.dataset, _convert_="all").load()] == ["alarm", "teapot"]
+    first = compose_config(["dataset=gso30", f"dataset.root={tmp_path}", "dataset.num_objects=2"])
+    assert [s.object_id for s in instantiate(first.dataset, _convert_="all").load()] == ["alarm", "backpack"]
+    for overrides, missing in ((["dataset.num_objects=3"], "bell"), (["dataset.objects=[teapot,toaster]"], "toaster"),
+                               ([], "bell")):
+        cfg = compose_config(["dataset=gso30", f"dataset.root={tmp_path}", *overrides])
+        with pytest.raises(MeshError, match=rf"GSO object '{missing}'"):
+            instantiate(cfg.dataset, _convert_="all").load()
+    unknown = compose_config(["dataset=gso30", f"dataset.root={tmp_path}", "dataset.objects=[teapot,mug]"])
+    with pytest.raises(ValueError, match=r"unknown objects: \['mug'\]"):
+        instantiate(unknown.dataset, _convert_="all").load()
+
+
 def test_synthetic30_bounds():
     assert len(synthetic30(30)) == 30
     with pytest.raises(ValueError, match="num_objects"):
