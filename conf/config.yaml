@@ -15,6 +15,7 @@ defaults:
   - summary: default
   - _self_
   - debug: null
+  - override hydra/help: obsguide
 
 seed: 0
 threads: ${usable_cpus:}   # torch's CPU threads: every CPU this process may use (its affinity, a container's quota)
@@ -32,13 +33,6 @@ hydra:
     subdir: ${hydra.job.num}
   job:
     chdir: false
-  help:
-    header: |
-      obsguide: guided image-to-3D sampling that obeys the geometry you measured.
-      Any key below is an override (key=value); add -m at the end to sweep comma-separated values.
-      The entry points and what they write: README.md; each component's settings: docs/.
-    footer: |
-      Powered by Hydra (https://hydra.cc); --hydra-help lists Hydra's own flags.
   callbacks:
     validate:   # every job of a sweep validated before the first runs
       _target_: pipeline.callbacks.ValidateSweepCallback

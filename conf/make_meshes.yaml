@@ -2,6 +2,7 @@
 defaults:
   - override hydra/job_logging: none
   - override hydra/hydra_logging: none
+  - override hydra/help: obsguide
   - _self_
 out: ${repo_root:}/outputs/unseen_meshes
 hydra:

@@ -2,6 +2,7 @@
 defaults:
   - override hydra/job_logging: none
   - override hydra/hydra_logging: none
+  - override hydra/help: obsguide
   - _self_
 table: null              # a table's name (table1, table2, an ablation's); null: table2, or with experiment=<name> that sweep's table
 experiment: null         # MLflow experiment to read (default: the one conf/ablation/<table>.yaml writes to); when given, also the output files' name

@@ -1,6 +1,7 @@
 # `python -m pipeline.simulate_capture mesh=FILE out=DIR`: a simulated RGB-D capture folder of any mesh
 # (format and sensor model: docs/capture.md). The defaults equal stages.capture.simulate's dataclass defaults.
 defaults:
+  - override hydra/help: obsguide
   - _self_
 mesh: ???                 # mesh file (.obj .glb .gltf .ply .stl .off)
 up: auto                  # its up axis, turned against gravity: auto (+y for .glb/.gltf, +z otherwise) or +x -x +y -y +z -z

@@ -1,5 +1,6 @@
 # Retraining the embedded backbone: `python -m pipeline.train` (overrides: train.seed=1 ...)
 defaults:
+  - override hydra/help: obsguide
   - _self_
 threads: 2
 paths:

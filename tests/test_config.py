@@ -184,16 +184,26 @@ def test_ablation_files_are_global_sweeps():
         assert "@package _global_" in text and "MULTIRUN" in text, path.name
 
 
-def test_help_says_what_the_program_is_and_lists_the_groups():
-    """`python -m pipeline --help` opened with Hydra's own "__main__ is powered by Hydra"."""
+@pytest.mark.parametrize("entry", ["pipeline", "pipeline.report", "pipeline.simulate_capture"])
+def test_help_says_what_the_program_is_and_lists_the_groups(entry):
+    """`python -m pipeline --help` opened with Hydra's own "__main__ is powered by Hydra"; every
+    entry point's config selects the project's help (conf/hydra/help/obsguide.yaml)."""
     import subprocess
     import sys
 
-    done = subprocess.run([sys.executable, "-m", "pipeline", "--help"], cwd=CONF_DIR.parent, capture_output=True,
+    done = subprocess.run([sys.executable, "-m", entry, "--help"], cwd=CONF_DIR.parent, capture_output=True,
                           text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.startswith("obsguide: guided image-to-3D sampling") and "powered by Hydra" not in done.stdout
-    assert "method: matching_cond, mv, mv_matching_cond, ours, ours_mv, prior, spacecontrol, tto" in done.stdout
+    if entry == "pipeline":
+        assert "method: matching_cond, mv, mv_matching_cond, ours, ours_mv, prior, spacecontrol, tto" in done.stdout
+
+
+def test_every_entry_points_config_selects_the_projects_help():
+    for path in sorted(CONF_DIR.glob("*.yaml")):
+        defaults = OmegaConf.to_container(OmegaConf.load(path)).get("defaults", [])
+        chosen = {k: v for d in defaults if isinstance(d, dict) for k, v in d.items()}
+        assert "config" in defaults or chosen.get("override hydra/help") == "obsguide", path.name
 
 
 @pytest.mark.parametrize("text, quota", [("max 100000", None), ("150000 100000", 2), ("50000 100000", 1),
