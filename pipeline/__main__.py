@@ -6,15 +6,22 @@ short summary with where the run is.
 """
 from __future__ import annotations
 
+import contextlib
 import sys
+from typing import TYPE_CHECKING
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
 from pipeline.config import peak_memory_mib  # importing pipeline.config registers ${repo_root:}
 from pipeline.summary import aggregate, format_summary, observation_line, observation_totals, seconds_line
 from pipeline.sweeps import job_name, job_values, param_key
+from pipeline.validate import bad_input_exits
+
+if TYPE_CHECKING:
+    from pipeline.experiment import Experiment
 
 KNOBS = ("method.name", "backbone.name", "dataset.name", "observability.name", "guidance.lambda_g",
          "guidance.likelihood", "guidance.through_network", "score.num_points", "render.novel_views", "render.novel_min_angle",
@@ -51,8 +58,9 @@ def _raise_if_interrupted() -> None:
         raise KeyboardInterrupt(f"signal {_INTERRUPTS[0]} received during the job")
 
 
-def run_job(cfg: DictConfig) -> dict:
-    """Validate, run, track; returns the aggregate metrics."""
+def run_job(cfg: DictConfig, experiment: Experiment | None = None) -> dict:
+    """Validate (unless ``experiment`` is given, already validated), run, track; returns the
+    aggregate metrics."""
     import signal
 
     import torch
@@ -62,7 +70,7 @@ def run_job(cfg: DictConfig) -> dict:
     from pipeline.run_logging import log_experiment
     from pipeline.tracking import JobRun, check_tracking_uri, resolve_tracking_uri, ui_hint
 
-    experiment = Experiment(cfg)
+    experiment = experiment or Experiment(cfg)
     parent = job_parent_run()
     uri = (parent or {}).get("uri") or resolve_tracking_uri(cfg.tracking.uri, cfg.paths.outputs)
     if cfg.tracking.enabled:
@@ -125,9 +133,15 @@ def _perceptual_note(experiment) -> str:
 
 @hydra.main(config_path="../conf", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> float | None:
-    """Hydra entry point; returns the mean CD (for sweepers that optimise)."""
+    """Hydra entry point; returns the mean CD (for sweepers that optimise). A single run's
+    refused input ends it with one `error:` line and exit 2, as the other entry points do (a
+    sweep's jobs are validated before the first runs, and a job's failure is the sweep's)."""
+    from pipeline.experiment import Experiment
+
+    with bad_input_exits() if HydraConfig.get().mode == RunMode.RUN else contextlib.nullcontext():
+        experiment = Experiment(cfg)
     try:
-        metrics = run_job(cfg)
+        metrics = run_job(cfg, experiment)
     except (ValueError, FileNotFoundError, RuntimeError) as exc:
         print("error: " + "\n".join([str(exc), *getattr(exc, "__notes__", [])]), file=sys.stderr)
         raise

@@ -339,13 +339,15 @@ def test_a_small_address_space_limit_gives_a_message_not_an_abort(tmp_path):
     assert done.returncode == 2 and "ulimit -v" in done.stderr and done.returncode != -signal.SIGABRT
 
 
-@pytest.mark.parametrize("entry, override", [("pipeline.quality", "score.chamfer.reduction=avg"),
+@pytest.mark.parametrize("entry, override", [("pipeline", "guidance.lambda_g=-1"),
+                                             ("pipeline.quality", "score.chamfer.reduction=avg"),
                                              ("pipeline.figure", "guidance.through_network=flase"),
                                              ("pipeline.bench", "bench.table2.enabled=flase"),
                                              ("pipeline.capture_bench", "guidance.lambda_g=-1")])
 def test_the_measuring_entry_points_refuse_bad_input_in_one_line(entry, override, tmp_path):
-    """Before, these ended in Hydra's trace (bench.table2.enabled=flase ran the sweep, and the
-    capture benchmark simulated its captures before checking the run's config)."""
+    """Before, these ended in Hydra's trace (`python -m pipeline` after its error line,
+    bench.table2.enabled=flase ran the sweep, and the capture benchmark simulated its captures
+    before checking the run's config)."""
     env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"} | {"PYOPENGL_PLATFORM": "egl"}
     figure_out = [f"figure.out={tmp_path / 'figure.png'}"] if entry == "pipeline.figure" else []
     done = subprocess.run([sys.executable, "-m", entry, f"paths.outputs={tmp_path}", "debug=default", *figure_out,
