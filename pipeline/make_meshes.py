@@ -9,6 +9,7 @@ from omegaconf import DictConfig
 
 from pipeline import config as _config  # noqa: F401  (registers ${repo_root:})
 from pipeline.cache import atomic_write_bytes
+from pipeline.validate import bad_input_exits
 from stages.datasets.unseen import unseen_meshes
 
 
@@ -16,8 +17,9 @@ from stages.datasets.unseen import unseen_meshes
 def main(cfg: DictConfig) -> None:
     """Write every mesh (each file atomically) and print where."""
     out = Path(cfg.out)
-    if out.exists() and not out.is_dir():
-        raise SystemExit(f"error: out={out} is a file; give a folder (it is created when missing)")
+    with bad_input_exits():
+        if out.exists() and not out.is_dir():
+            raise ValueError(f"out={out} is a file; give a folder (it is created when missing)")
     for name, mesh in unseen_meshes().items():
         atomic_write_bytes(out / name / f"{name}.ply", mesh.export(file_type="ply"))
     print(f"wrote {len(list(out.glob('*/*.ply')))} meshes under {out}; run them with "

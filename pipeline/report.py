@@ -22,6 +22,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from pipeline.cache import atomic_write_text
 from pipeline.config import CONF_DIR
+from pipeline.validate import bad_input_exits
 
 if TYPE_CHECKING:
     import pandas
@@ -351,7 +352,7 @@ def table_experiment(cfg: DictConfig) -> str:
     name = table_name(cfg)
     path = CONF_DIR / "ablation" / f"{name}.yaml"
     if not path.is_file():
-        raise SystemExit(f"unknown table {name!r}: choose one of {', '.join(ablations())} (the sweep "
+        raise ValueError(f"unknown table {name!r}: choose one of {', '.join(ablations())} (the sweep "
                          "`python -m pipeline +ablation=<name> -m` fills it), or name any other sweep's MLflow "
                          "experiment with experiment=<name>")
     return OmegaConf.load(path).tracking.experiment
@@ -368,11 +369,16 @@ def no_runs_message(uri: str, experiment: str, ablation: str | None) -> str:
     return f"no finished runs in MLflow experiment '{experiment}' at {uri}; run {sweep} first ({where})"
 
 
-def build(table_name: str, uri: str, experiment: str, cfg: DictConfig) -> tuple[dict, str]:
-    """The table structure (with its caption) and the perceptual metric's display name."""
+def finished_runs(uri: str, experiment: str, table_name: str, cfg: DictConfig) -> pandas.DataFrame:
+    """The experiment's finished job runs, newest first; ValueError saying what to run when it has none."""
     frame = latest_runs(uri, experiment)
     if frame.empty:
-        raise SystemExit(no_runs_message(uri, experiment, None if cfg.experiment else table_name))
+        raise ValueError(no_runs_message(uri, experiment, None if cfg.experiment else table_name))
+    return frame
+
+
+def build(table_name: str, frame: pandas.DataFrame, cfg: DictConfig) -> tuple[dict, str]:
+    """The table structure (with its caption) and the perceptual metric's display name."""
     col = perceptual_column(frame)
     name = col.split(".", 1)[1]
     spec = cfg.tables.get(table_name)
@@ -396,17 +402,17 @@ def write_all(table_name: str, table: dict, perceptual_name: str, out_dir: Path,
 
 @hydra.main(config_path="../conf", config_name="report", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    """Regenerate one table from MLflow and print it."""
+    """Regenerate one table from MLflow and print it; a table it cannot build (an unknown
+    name, no store, no finished run) ends it with one `error:` line and exit 2."""
     from pipeline.tracking import check_store_exists, resolve_tracking_uri
 
     uri = resolve_tracking_uri(cfg.tracking.uri, cfg.paths.outputs, create=False)
-    experiment = table_experiment(cfg)
-    try:
-        check_store_exists(uri)
-    except FileNotFoundError as exc:
-        raise SystemExit(f"error: {exc}") from None
     name = table_name(cfg)
-    table, perceptual = build(name, uri, experiment, cfg)
+    with bad_input_exits():
+        experiment = table_experiment(cfg)
+        check_store_exists(uri)
+        frame = finished_runs(uri, experiment, name, cfg)
+    table, perceptual = build(name, frame, cfg)
     stem = cfg.experiment or name
     md = write_all(name, table, perceptual, Path(cfg.paths.tables), stem)
     print(md)

@@ -147,7 +147,7 @@ def test_an_experiment_named_without_a_table_gets_its_own_sweep_table():
 
 
 def test_an_unknown_table_is_refused_listing_the_ablations():
-    with pytest.raises(SystemExit, match=r"unknown table 'nope': choose one of cooldown, .*table2_subvoxel.*experiment=<name>"):
+    with pytest.raises(ValueError, match=r"unknown table 'nope': choose one of cooldown, .*table2_subvoxel.*experiment=<name>"):
         table_experiment(compose_config(["table=nope"], name="report"))
 
 
@@ -167,5 +167,5 @@ def test_a_missing_store_is_refused_and_nothing_is_created(tmp_path):
     for override in (f"paths.outputs={missing}", f"tracking.uri=sqlite:///{missing / 'x.db'}"):
         run = subprocess.run([sys.executable, "-m", "pipeline.report", "table=steps", override], cwd=REPO_ROOT,
                              env=dict(os.environ), capture_output=True, text=True, timeout=120)
-        assert run.returncode == 1 and "error: no MLflow store at" in run.stderr, run.stderr
+        assert run.returncode == 2 and run.stderr.startswith("error: no MLflow store at"), run.stderr
         assert not missing.exists()

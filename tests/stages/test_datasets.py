@@ -346,4 +346,5 @@ def test_make_meshes_refuses_a_file_as_its_folder(tmp_path):
     target = tmp_path / "a_file"
     target.write_text("x")
     proc = _make_meshes(target)
-    assert proc.returncode != 0 and f"out={target} is a file" in proc.stderr and target.read_text() == "x"
+    assert proc.returncode == 2 and proc.stderr.startswith(f"error: out={target} is a file")
+    assert target.read_text() == "x"
