@@ -5,7 +5,8 @@ defaults:
 threads: 2
 paths:
   outputs: ${repo_root:}/outputs   # training-set cache (train_data/) and the default MLflow store
-output: null          # default: stages/backbones/tiny/weights/tiny.safetensors
+output: ${paths.outputs}/train/tiny.safetensors   # weights written here (+ provenance .json): backbone.weights=<this>;
+                      # only output=stages/backbones/tiny/weights/tiny.safetensors replaces the shipped weights
 train:
   seed: 0
   n_objects: 2400

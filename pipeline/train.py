@@ -18,6 +18,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from pipeline import config as _config  # noqa: F401  (registers ${repo_root:})
+from pipeline.config import REPO_ROOT
 from pipeline.validate import ConfigError, check_number, check_range, check_switch
 from stages.backbones.tiny.backbone import DEFAULT_WEIGHTS, TinyBackbone, save_weights
 from stages.backbones.tiny.model import DECODER_FIELDS, TinyConfig
@@ -57,6 +58,7 @@ def check_training_config(cfg: DictConfig) -> tuple[TrainSettings, ViewSettings,
     check_range("views.elevation_min", cfg.views.elevation_min, -90.0, cfg.views.elevation_max)
     check_range("views.elevation_max", cfg.views.elevation_max, cfg.views.elevation_min, 90.0)
     _weights_sources(cfg.train)
+    _output_file(cfg.output)
     model = TinyConfig(**OmegaConf.to_container(cfg.model, resolve=True))
     if cfg.views.size % model.image:
         raise ConfigError(f"views.size={cfg.views.size}: must be a multiple of model.image={model.image} "
@@ -74,6 +76,18 @@ def _weights_sources(train: DictConfig) -> None:
         path = train[key]
         if path and not Path(path).is_file():
             raise ConfigError(f"train.{key}={path}: no such weights file")
+
+
+def _output_file(output: object) -> None:
+    """``output`` names a weights file to write: a path that is not a folder. It defaults to the
+    run's outputs, so an experiment with the training never replaces the shipped weights, which
+    only ``output=<the shipped file>`` does."""
+    if not isinstance(output, str) or not output.strip():
+        raise ConfigError(f"output={output!r}: give the weights file to write, e.g. "
+                          f"output=outputs/train/tiny.safetensors (output={DEFAULT_WEIGHTS.relative_to(REPO_ROOT)} "
+                          "replaces the shipped weights)")
+    if Path(output).is_dir():
+        raise ConfigError(f"output={output}: is a folder; give the weights file to write (<folder>/tiny.safetensors)")
 
 
 def _logger(cfg: DictConfig):
@@ -108,7 +122,7 @@ def main(cfg: DictConfig) -> None:
         else:
             model, vae, flow, mean, std, losses = _train_vae_and_flow(settings, model, occ, data, log)
             base = {}
-        out = Path(cfg.output) if cfg.output else DEFAULT_WEIGHTS
+        out = Path(cfg.output)
         provenance = settings_dict(settings, model, views) | base | {
             "final_losses": losses, "minutes": (time.time() - start) / 60,
             "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
@@ -118,7 +132,8 @@ def main(cfg: DictConfig) -> None:
         if run is not None:
             log(losses, 0)
             run.log_artifact(str(out.with_suffix(".json")))
-        print(f"saved {out} ({out.stat().st_size / 1e6:.1f} MB) after {provenance['minutes']:.1f} min")
+        print(f"saved {out} ({out.stat().st_size / 1e6:.1f} MB) after {provenance['minutes']:.1f} min; "
+              f"run with it: python -m pipeline backbone.weights={out}")
 
 
 def _train_vae_and_flow(settings: TrainSettings, model: TinyConfig, occ: torch.Tensor, data: dict, log):

@@ -44,6 +44,19 @@ def test_reusing_two_weights_files_at_once_is_refused(tmp_path):
         check_training_config(cfg)
 
 
+def test_retraining_writes_the_runs_outputs_never_the_shipped_weights_unless_named(tmp_path):
+    """Before, `python -m pipeline.train` without output= replaced the shipped weights file."""
+    from stages.backbones.tiny.backbone import DEFAULT_WEIGHTS
+
+    cfg = compose_config([f"paths.outputs={tmp_path}"], name="train")
+    assert Path(cfg.output) == tmp_path / "train" / "tiny.safetensors" and Path(cfg.output) != DEFAULT_WEIGHTS
+    for override, message in (("output=null", r"output=None: give the weights file to write"),
+                              (f"output={tmp_path}", r"is a folder; give the weights file to write")):
+        with pytest.raises(ValueError, match=message):
+            check_training_config(compose_config([override], name="train"))
+    check_training_config(compose_config([f"output={DEFAULT_WEIGHTS}"], name="train"))
+
+
 def test_the_defaults_are_the_dataclass_defaults():
     assert check_training_config(compose_config([], name="train")) == (TrainSettings(), ViewSettings(), TinyConfig())
 
