@@ -47,7 +47,7 @@ def register_resolvers() -> None:
     if not OmegaConf.has_resolver("mul"):
         OmegaConf.register_new_resolver("mul", lambda a, b: float(a) * float(b))
     if not OmegaConf.has_resolver("usable_cpus"):
-        OmegaConf.register_new_resolver("usable_cpus", usable_cpus)
+        OmegaConf.register_new_resolver("usable_cpus", usable_cpus, use_cache=True)  # read once per process
 
 
 register_resolvers()

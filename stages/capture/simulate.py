@@ -61,7 +61,7 @@ import math
 import os
 import secrets
 import shutil
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -739,36 +739,22 @@ def _is_number(value: object) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
-def _expected(default: object) -> str | None:
-    """What a setting whose default is ``default`` must be, phrased for a message (None: a nested
-    dataclass or a value with no required kind)."""
+def _kind(default: object) -> tuple[str, Callable[[object], bool]] | None:
+    """What a setting whose default is ``default`` must be: the phrase for a message and its test
+    (None: no required kind, e.g. a nested dataclass, which checks itself). An int default wants
+    an integer (not a bool), a float any finite number, a tuple as many finite numbers."""
     if isinstance(default, bool):
-        return "true or false"
+        return "true or false", lambda value: isinstance(value, bool)
     if isinstance(default, int):
-        return "an integer"
+        return "an integer", lambda value: isinstance(value, int) and not isinstance(value, bool)
     if isinstance(default, float):
-        return "a finite number"
+        return "a finite number", _is_number
     if isinstance(default, str):
-        return "a string"
+        return "a string", lambda value: isinstance(value, str)
     if isinstance(default, tuple):
-        return f"{len(default)} finite numbers"
+        return f"{len(default)} finite numbers", lambda value: (isinstance(value, tuple) and len(value) == len(default)
+                                                                and all(map(_is_number, value)))
     return None
-
-
-def _fits(value: object, default: object) -> bool:
-    """Whether ``value`` is of the kind of ``default``: an integer (not a bool) for an int, any
-    finite number for a float, a bool for a bool, as many finite numbers for a tuple."""
-    if isinstance(default, bool):
-        return isinstance(value, bool)
-    if isinstance(default, int):
-        return isinstance(value, int) and not isinstance(value, bool)
-    if isinstance(default, float):
-        return _is_number(value)
-    if isinstance(default, str):
-        return isinstance(value, str)
-    if isinstance(default, tuple):
-        return isinstance(value, tuple) and len(value) == len(default) and all(map(_is_number, value))
-    return True
 
 
 def _check_kinds(cls: type, values: Mapping, prefix: str) -> None:
@@ -781,8 +767,9 @@ def _check_kinds(cls: type, values: Mapping, prefix: str) -> None:
         default = f.default_factory() if f.default is dataclasses.MISSING else f.default
         if default is None:  # principal_point: None or an (x, y) pair
             default = (0.0, 0.0) if values[f.name] is not None else None
-        if not _fits(values[f.name], default):
-            raise ValueError(f"{prefix}{f.name} must be {_expected(default)}, got {values[f.name]!r}")
+        kind = _kind(default)
+        if kind is not None and not kind[1](values[f.name]):
+            raise ValueError(f"{prefix}{f.name} must be {kind[0]}, got {values[f.name]!r}")
 
 
 def _known(cls: type, config: Mapping, prefix: str) -> dict:
