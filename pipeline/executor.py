@@ -13,7 +13,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import ModuleType
-from typing import Any, Mapping
+from typing import Any, Iterator, Mapping
 
 from omegaconf import DictConfig, OmegaConf, open_dict
 from tqdm import tqdm
@@ -80,7 +80,8 @@ class Graph:
 @dataclass
 class NodeRun:
     """What one node resolved to: its config, declaration, key, entry folders, how many entries it
-    computed and the wall seconds that took (its inputs' loading included; 0 when all were cached)."""
+    computed and the wall seconds that took (its inputs' loading included, waiting for a parallel
+    job's entries not; 0 when all were cached)."""
 
     node: Node
     cfg: DictConfig
@@ -163,17 +164,30 @@ class Executor:
         stage, objects = run.stage, self.objects
         missing = set(self.cache.missing(stage, run.key, [o.entry for o in objects]))
         todo = [(i, o) for i, o in enumerate(objects) if o.entry in missing]
-        run.computed = len(todo)
         size = max(1, int(OmegaConf.select(run.cfg, stage.batch))) if stage.batch else 1
         ctx = self.ctx.for_node(run.cfg, Checkpoints(self.cache, run.key))
-        began = time.perf_counter()
         with tqdm(total=len(objects), initial=len(objects) - len(todo), desc=run.node.name, disable=not show,
                   unit="object", dynamic_ncols=True) as bar:
             for start in range(0, len(todo), size):
                 batch = todo[start:start + size]
-                self._compute_batch(run, ctx, [i for i, _ in batch], [o for _, o in batch])
+                with self._claimed(run, batch) as still_missing:
+                    if still_missing:
+                        began = time.perf_counter()
+                        self._compute_batch(run, ctx, [i for i, _ in still_missing], [o for _, o in still_missing])
+                        run.seconds += time.perf_counter() - began
+                        run.computed += len(still_missing)
                 bar.update(len(batch))
-        run.seconds = time.perf_counter() - began if todo else 0.0
+
+    @contextlib.contextmanager
+    def _claimed(self, run: NodeRun, batch: list[tuple[int, Any]]) -> Iterator[list[tuple[int, Any]]]:
+        """Hold the entry locks of a batch (taken in name order, so that jobs never deadlock) and
+        yield the part of it that is still missing: a parallel job (joblib, submitit, SLURM on one
+        store) that computed the same entries meanwhile has published them, and this job waits for
+        it and reuses them instead of computing them a second time."""
+        with contextlib.ExitStack() as stack:
+            for entry in sorted({o.entry for _, o in batch}):
+                stack.enter_context(self.cache.lock(run.stage, run.key, entry))
+            yield [(i, o) for i, o in batch if not self.cache.is_complete(run.stage, run.key, o.entry)]
 
     def _compute_batch(self, run: NodeRun, ctx: Context, indices: list[int], objects: list) -> None:
         """One compute call; its entries are published together, or none of them on an error."""

@@ -3,6 +3,8 @@ all-or-nothing batches and artifact release, without any science."""
 from __future__ import annotations
 
 import json
+import multiprocessing
+import os
 import time
 import types
 from dataclasses import dataclass
@@ -149,3 +151,40 @@ def test_each_node_reports_the_seconds_it_spent_computing(tmp_path):
 def test_the_seconds_line_names_the_nodes_that_took_time_largest_first():
     assert seconds_line({"decode": 0.2, "sample": 31.4, "align_score": 4.25}) == "computed in: sample 31 s, align_score 4.2 s"
     assert seconds_line({"sample": 0.0, "decode": 0.0}) == ""
+
+
+def _marked_slow_compute(ctx, objects, upstream, out_dirs):
+    """Compute slowly and leave one mark file per object computed, named by process and object."""
+    time.sleep(0.2)
+    for o in objects:
+        (Path(ctx.cfg.marks) / f"{os.getpid()}-{o.object_id}").touch()
+    _count_compute(ctx, objects, upstream, out_dirs)
+
+
+def _run_parallel_job(root: str, marks: str, barrier) -> None:
+    """Child process: one job of a parallel sweep, sharing the store with its sibling."""
+    slow = _module("toy_marked", Stage("count", 1, reads=("scale",), writes=("n.json",)), _marked_slow_compute, COUNT.load)
+    config = OmegaConf.create({"scale": 1, "batch": 2, "fail_on": None, "marks": marks})
+    ex = Executor(Graph((Node("count", slow), Node("double", DOUBLE)), {"": "double"}),
+                  Context(config, progress=False), [Obj("a"), Obj("bb"), Obj("ccc")], Cache(root))
+    barrier.wait(timeout=30)
+    ex.run()
+    assert ex.rows() == [{"object": "a", "m": 2}, {"object": "bb", "m": 4}, {"object": "ccc", "m": 6}]
+    (Path(marks) / f"{os.getpid()}-computed-{ex.computed['count']}").touch()
+
+
+def test_parallel_jobs_on_one_store_compute_each_entry_once(tmp_path):
+    marks = tmp_path / "marks"
+    marks.mkdir()
+    ctx = multiprocessing.get_context("spawn")
+    barrier = ctx.Barrier(2)
+    procs = [ctx.Process(target=_run_parallel_job, args=(str(tmp_path / "store"), str(marks), barrier)) for _ in range(2)]
+    for proc in procs:
+        proc.start()
+    for proc in procs:
+        proc.join(timeout=120)
+    assert [proc.exitcode for proc in procs] == [0, 0]
+    computed = sorted(p.name.split("-", 1)[1] for p in marks.iterdir() if "-computed-" not in p.name)
+    assert computed == ["a", "bb", "ccc"]
+    counts = sorted(int(p.name.rsplit("-", 1)[1]) for p in marks.iterdir() if "-computed-" in p.name)
+    assert sum(counts) == 3
