@@ -26,11 +26,13 @@ class RaySet:
     background_origins: np.ndarray | None = None
     background_dirs: np.ndarray | None = None
     dropped_invalid_depth: int = 0
+    origins_among_points: int = 0
 
     def counts(self) -> dict[str, int]:
-        """How many rays were kept and how many inputs were dropped, by reason."""
+        """How many rays were kept, how many inputs were dropped, by reason, and how many rays start
+        among the object's own points (`origins_among_points`)."""
         return {"rays": len(self), "dropped_nonfinite": self.dropped_nonfinite,
-                "dropped_invalid_depth": self.dropped_invalid_depth}
+                "dropped_invalid_depth": self.dropped_invalid_depth, "origins_among_points": self.origins_among_points}
 
     def __post_init__(self) -> None:
         if self.origins.shape != self.points.shape or self.points.ndim != 2 or self.points.shape[1] != 3:
@@ -112,7 +114,33 @@ def load_user_observation(path: str | Path) -> RaySet:
     if not inside_cube(rays.points).any():
         raise ValueError(f"observation file {path}: none of its {len(rays)} points lies inside the canonical "
                          "cube [-0.5, 0.5]^3 (is it in the object's canonical frame?)")
+    rays.origins_among_points = int(origins_among_points(rays).sum())
+    if rays.origins_among_points > MAX_ORIGINS_AMONG_POINTS * len(rays):
+        raise ValueError(f"observation file {path}: {rays.origins_among_points} of its {len(rays)} rays start inside "
+                         "the bounding box of the object's points (those in the canonical cube), yet every ray claims "
+                         "free space from its origin to its point, so guidance would hollow the object: the origins "
+                         "must be the camera centres, outside the object, in the canonical frame (not zeros or the "
+                         "camera's own frame)")
     return rays
+
+
+MAX_ORIGINS_AMONG_POINTS = 0.5
+"""A user's file in which more than this fraction of the rays start among the object's own points
+is refused; fewer are counted (`origins_among_points`)."""
+
+
+def origins_among_points(rays: RaySet) -> np.ndarray:
+    """Whether each ray of positive length starts inside the axis-aligned bounding box of the
+    points that lie in the canonical cube: a camera cannot see an object from inside it, so such
+    origins are almost always wrong (zeros, or the camera frame's), and each such ray claims the
+    object's inside free. Points outside the cube (a room's walls) do not widen the box, and a
+    zero-length ray (origin at its point) claims no free space and is not counted."""
+    inner = rays.points[inside_cube(rays.points)]
+    if len(inner) == 0:
+        return np.zeros(len(rays), dtype=bool)
+    low, high = inner.min(axis=0), inner.max(axis=0)
+    among = np.all((rays.origins >= low) & (rays.origins <= high), axis=1)
+    return among & np.any(rays.origins != rays.points, axis=1)
 
 
 MAX_INVALID_DEPTH_FRACTION = 0.5

@@ -156,6 +156,40 @@ def test_invalid_depth_pixels_are_counted_and_a_mostly_invalid_view_is_refused(t
         load_user_observation(worse)
 
 
+def _sphere_points(count: int) -> np.ndarray:
+    """Points on a sphere of radius 0.3 at the cube's centre: an object's observed surface."""
+    directions = np.random.default_rng(1).normal(size=(count, 3))
+    return 0.3 * directions / np.linalg.norm(directions, axis=1, keepdims=True)
+
+
+def test_origins_among_the_objects_points_are_refused_or_counted(tmp_path):
+    """A file whose origin is the object's centre (zeros, or a camera-frame origin) made every ray
+    claim the object's inside free: IoU 0.16 against 0.81 with the camera centres, silently. Most
+    rays starting among the points is refused; a few are counted and named in the summary line;
+    zero-length rays and points outside the cube (a room's walls) do not count."""
+    from pipeline.summary import observation_line
+    from stages.observations import load_user_observation
+
+    points = _sphere_points(1000)
+    np.savez(tmp_path / "centre.npz", points=points, origin=np.zeros(3))
+    with pytest.raises(ValueError, match=r"centre\.npz: 1000 of its 1000 rays start inside the bounding box"):
+        load_user_observation(tmp_path / "centre.npz")
+    origins = np.tile([0.0, 0.0, 2.0], (1000, 1))
+    origins[:300] = 0.0
+    origins[300:400] = points[300:400]
+    walls = np.array([[3.0, 0, 0], [-3.0, 0, 0], [0, 3.0, 0], [0, -3.0, 0], [0, 0, 3.0], [0, 0, -3.0]])
+    np.savez(tmp_path / "some.npz", points=np.concatenate([points, walls]),
+             origins=np.concatenate([origins, np.tile([0.0, 0.0, 2.0], (6, 1))]))
+    rays = load_user_observation(tmp_path / "some.npz")
+    assert rays.origins_among_points == 300 and len(rays) == 1006
+    line = observation_line({"obj": {"file": "some.npz", **rays.counts()}})
+    assert "300 rays start inside the bounding box" in line
+    np.savez(tmp_path / "good.npz", points=points, origin=[0.0, 0.0, 2.0])
+    good = load_user_observation(tmp_path / "good.npz")
+    assert good.origins_among_points == 0
+    assert "bounding box" not in observation_line({"obj": {"file": "good.npz", **good.counts()}})
+
+
 def test_depth_views_of_different_sizes_are_read_each_with_its_camera(tmp_path):
     """Two sensors of one object need not share an image size; before, such a file was refused
     ("depth views have different sizes")."""
