@@ -3,6 +3,8 @@ backbone's fingerprint and the user's observation files hashed into the config, 
 objects listed, and the stage graph bound to the cache."""
 from __future__ import annotations
 
+import hashlib
+import json
 from dataclasses import dataclass
 
 from hydra.utils import instantiate
@@ -12,8 +14,9 @@ from pipeline.cache import Cache, sweep_stale_tmp
 from pipeline.context import Context
 from pipeline.executor import Executor, Graph
 from pipeline.graph import BASELINE_PREFIX, METHOD_PREFIX, experiment_graph
-from pipeline.validate import validate
+from pipeline.validate import ConfigError, validate
 from stages.datasets.loaders import ObjectSpec
+from stages.inputs import file_frame
 from stages.observations import files_digest, load_user_observation, observation_file
 
 
@@ -55,11 +58,29 @@ class Experiment:
         self.observation_counts: dict[str, dict[str, int]] = {}
         if obs.source != "files":
             return
+        frames = self._file_frames()
         files = [observation_file(obs.root, o.object_id) for o in self.objects]
+        digest = files_digest(files)
+        if frames is not None:
+            digest = hashlib.sha256(f"{digest}:{json.dumps(frames, sort_keys=True)}".encode()).hexdigest()
         with open_dict(self.cfg):
-            self.cfg.observations.content_sha256 = files_digest(files)
+            self.cfg.observations.content_sha256 = digest
+            self.cfg.observations.to_canonical = frames
         for spec, path in zip(self.objects, files):
-            self.observation_counts[spec.object_id] = {"file": path.name, **load_user_observation(path).counts()}
+            rays = load_user_observation(path, file_frame(self.cfg, spec.object_id))
+            self.observation_counts[spec.object_id] = {"file": path.name, **rays.counts()}
+
+    def _file_frames(self) -> dict[str, list[list[float]]] | None:
+        """With ``observations.frame=mesh``: each object's similarity from its mesh file's frame to
+        the canonical frame (what moves its observation file); None in the canonical frame."""
+        if self.cfg.observations.frame != "mesh":
+            return None
+        generated = [spec.object_id for spec in self.objects if spec.to_canonical is None]
+        if generated:
+            raise ConfigError(f"observations.frame=mesh: dataset {self.cfg.dataset.name}'s objects are not read from "
+                              f"mesh files ({generated[0]} has no file frame); use a dataset of mesh files (mesh_folder, "
+                              "gso30) or observations.frame=canonical")
+        return {spec.object_id: spec.to_canonical().tolist() for spec in self.objects}
 
     @property
     def context(self) -> Context:

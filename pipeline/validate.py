@@ -22,6 +22,7 @@ from stages.metrics.perceptual import BACKBONE_WEIGHT_FILES, STLPIPS_NETS
 from stages.rendering.cameras import CUBE_HALF_DIAGONAL
 
 OBSERVATION_SOURCES = ("rendered", "files")
+OBSERVATION_FRAMES = ("canonical", "mesh")
 MIN_INTEGERS = (("sampler.steps", 1), ("backbone.batch_size", 1), ("score.num_points", 100),
                 ("observability.num_views", 1), ("render.max_views", 1), ("render.pixel_stride", 1),
                 ("render.novel_views", 1), ("decode.upsample", 1), ("seed", 0), ("threads", 1),
@@ -172,6 +173,9 @@ def validate(cfg: DictConfig) -> None:
              experiment, "must be a non-empty MLflow experiment name")
     _require(cfg.observations.source in OBSERVATION_SOURCES, "observations.source", cfg.observations.source,
              f"must be one of {OBSERVATION_SOURCES}")
+    if cfg.observations.source == "files":
+        _require(cfg.observations.get("frame") in OBSERVATION_FRAMES, "observations.frame", cfg.observations.get("frame"),
+                 f"must be one of {OBSERVATION_FRAMES}")
     component(cfg, "dataset")
     component(cfg, "method")
     component(cfg, "backbone")

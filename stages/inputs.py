@@ -39,10 +39,23 @@ def level_rays(cfg: DictConfig, object_id: str, views: RenderedViews, seed: int)
     the rendered depth back-projected (with render.depth_noise and render.pixel_stride), plus
     the rays of pixels that saw nothing (background)."""
     if cfg.observations.source == "files":
-        return load_user_observation(observation_file(cfg.observations.root, object_id))
+        return load_user_observation(observation_file(cfg.observations.root, object_id), file_frame(cfg, object_id))
     r = cfg.render
     return from_views(views.depth, views.cameras, views_used(views, cfg.observability.num_views), r.depth_noise,
                       r.pixel_stride, seed, background=True)
+
+
+def file_frame(cfg: DictConfig, object_id: str) -> np.ndarray | None:
+    """The similarity that moves an object's observation file into the canonical frame
+    (``observations.frame=mesh``: its mesh file's, filled in by the experiment before any work),
+    or None when the files are in the canonical frame."""
+    if cfg.observations.get("frame", "canonical") != "mesh":
+        return None
+    frames = cfg.observations.get("to_canonical")
+    if frames is None or object_id not in frames:
+        raise ValueError(f"observations.frame=mesh: no mesh-file frame for {object_id!r} (observations.to_canonical "
+                         "is filled in when the experiment is built)")
+    return np.asarray(frames[object_id], np.float64)
 
 
 def views_used(views: RenderedViews, num_views: int) -> list[int]:

@@ -8,7 +8,7 @@ from __future__ import annotations
 import hashlib
 import json
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -93,8 +93,9 @@ def clean(origins: np.ndarray, points: np.ndarray) -> RaySet:
     return RaySet(origins[ok], points[ok], int((~ok).sum()))
 
 
-def load_user_observation(path: str | Path) -> RaySet:
-    """A user's observation file, checked before any sampling.
+def load_user_observation(path: str | Path, to_canonical: np.ndarray | None = None) -> RaySet:
+    """A user's observation file, checked before any sampling; with ``to_canonical`` (a 4x4
+    similarity) the file is in another frame (its mesh file's) and its rays are moved by it first.
 
     ``.npz`` with ``points`` (N,3) and either ``origins`` (N,3) or ``origin`` (3,); or a
     ``.json`` listing views {"depth": "<file.npy>", "K": 3x3, "cam_to_world": 4x4} (OpenCV
@@ -111,9 +112,12 @@ def load_user_observation(path: str | Path) -> RaySet:
         rays = _read_observation(path)
     except (KeyError, ValueError, OSError) as err:
         raise ValueError(f"observation file {path}: {err}") from err
+    if to_canonical is not None:
+        rays = moved(rays, to_canonical)
     if not inside_cube(rays.points).any():
         raise ValueError(f"observation file {path}: none of its {len(rays)} points lies inside the canonical "
-                         "cube [-0.5, 0.5]^3 (is it in the object's canonical frame?)")
+                         "cube [-0.5, 0.5]^3 (is it in the object's canonical frame? one in its mesh file's frame needs "
+                         "observations.frame=mesh)")
     rays.origins_among_points = int(origins_among_points(rays).sum())
     if rays.origins_among_points > MAX_ORIGINS_AMONG_POINTS * len(rays):
         raise ValueError(f"observation file {path}: {rays.origins_among_points} of its {len(rays)} rays start inside "
@@ -122,6 +126,16 @@ def load_user_observation(path: str | Path) -> RaySet:
                          "must be the camera centres, outside the object, in the canonical frame (not zeros or the "
                          "camera's own frame)")
     return rays
+
+
+def moved(rays: RaySet, similarity: np.ndarray) -> RaySet:
+    """The rays with their origins and points moved by a 4x4 similarity (rotation, uniform scale,
+    translation), their drop counts kept; rays made only in the canonical frame (background
+    half-lines) must not be present."""
+    if rays.background_origins is not None:
+        raise ValueError("background rays are made in the canonical frame and cannot be moved")
+    linear, shift = np.asarray(similarity, np.float64)[:3, :3], np.asarray(similarity, np.float64)[:3, 3]
+    return replace(rays, origins=rays.origins @ linear.T + shift, points=rays.points @ linear.T + shift)
 
 
 MAX_ORIGINS_AMONG_POINTS = 0.5

@@ -5,6 +5,12 @@
 # They replace the rays of `ours`, `ours_mv` and `spacecontrol`; the conditioning image and the
 # pointmap of `matching_cond` still come from the render stage. The cache key holds the files'
 # content hash (observations.content_sha256 is filled in before any work; do not set it).
+# frame: canonical (the files are in the canonical frame) or mesh (in the object's mesh file's own
+# frame and units, as a scan registered to its mesh is: each file is moved by the similarity that
+# puts its mesh into the cube; mesh_folder and gso30 only). to_canonical holds those similarities,
+# filled in before any work (do not set it).
 source: files
 root: ???
+frame: canonical
 content_sha256: null
+to_canonical: null

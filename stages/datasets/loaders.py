@@ -17,9 +17,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
 import trimesh
 
-from stages.datasets.meshing import MESH_SUFFIXES, MeshError, check_extent, check_up, file_up, load_mesh, normalize_to_canonical, to_z_up
+from stages.datasets.meshing import (MESH_SUFFIXES, MeshError, canonical_similarity, check_extent, check_up, file_up, load_mesh,
+                                     normalize_to_canonical, to_z_up)
 from stages.datasets.synthetic import kind_for, object_seed, synthetic_object
 
 GSO30_NAMES = ("alarm", "backpack", "bell", "blocks", "chicken", "cream", "elephant", "grandfather",
@@ -30,11 +32,14 @@ GSO30_NAMES = ("alarm", "backpack", "bell", "blocks", "chicken", "cream", "eleph
 
 @dataclass(frozen=True)
 class ObjectSpec:
-    """One object: its id, a fingerprint of its source (for cache keys), and a mesh loader."""
+    """One object: its id, a fingerprint of its source (for cache keys), a mesh loader and, for an
+    object read from a mesh file, the similarity from that file's frame to the canonical frame
+    (``to_canonical``; None for objects generated in the canonical frame)."""
 
     object_id: str
     fingerprint: str
     load: Callable[[], trimesh.Trimesh]
+    to_canonical: Callable[[], np.ndarray] | None = None
 
     @property
     def entry(self) -> str:
@@ -79,7 +84,8 @@ def _folder_object(oid: str, mesh_path: Path, extent: float, up: str) -> ObjectS
     load_mesh(mesh_path)
     axis = file_up(mesh_path, up)
     return ObjectSpec(oid, _file_fingerprint([mesh_path, *siblings]) + f"{extent}{axis}",
-                      lambda: normalize_to_canonical(to_z_up(load_mesh(mesh_path), axis), extent))
+                      lambda: normalize_to_canonical(to_z_up(load_mesh(mesh_path), axis), extent),
+                      lambda: canonical_similarity(load_mesh(mesh_path), axis, extent))
 
 
 def gso30(root: str | Path, extent: float = 0.9, names: tuple[str, ...] = GSO30_NAMES,

@@ -119,6 +119,22 @@ def normalize_to_canonical(mesh: trimesh.Trimesh, extent: float = 0.9) -> trimes
     return out
 
 
+def canonical_similarity(mesh: trimesh.Trimesh, up: str, extent: float = 0.9) -> np.ndarray:
+    """The 4x4 similarity that ``normalize_to_canonical(to_z_up(mesh, up), extent)`` applies to the
+    points of ``mesh``'s own frame (its file's axes and units): the up turn, then the bounding box
+    centred and its largest side scaled to ``extent``. Data given in a mesh file's frame (a user's
+    observed points and cameras) reaches the canonical frame by it."""
+    lo, hi = to_z_up(mesh, up).bounds
+    size = float((hi - lo).max())
+    if not np.isfinite(size) or size <= 0:
+        raise MeshError("mesh has a degenerate bounding box")
+    turn = np.eye(4)
+    turn[:3, :3] = _TO_Z_UP[up]
+    centre = np.eye(4)
+    centre[:3, 3] = -(lo + hi) / 2
+    return np.diag([extent / size] * 3 + [1.0]) @ centre @ turn
+
+
 def outward(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     """The mesh with outward-facing triangles (a closed mesh of negative volume is inverted)."""
     if mesh.is_watertight and mesh.volume < 0:

@@ -348,3 +348,23 @@ def test_make_meshes_refuses_a_file_as_its_folder(tmp_path):
     proc = _make_meshes(target)
     assert proc.returncode == 2 and proc.stderr.startswith(f"error: out={target} is a file")
     assert target.read_text() == "x"
+
+
+@pytest.mark.parametrize("suffix, up", [(".glb", "auto"), (".obj", "auto"), (".ply", "-x")])
+def test_the_file_frames_similarity_moves_the_file_onto_the_canonical_mesh(tmp_path, suffix, up):
+    """`ObjectSpec.to_canonical` is what the loader does to a mesh file (the up turn, the centring
+    and the scale), so data in the file's frame (observation files, observations.frame=mesh)
+    lands on the canonical mesh."""
+    from stages.datasets.meshing import load_mesh
+
+    mesh = trimesh.creation.box([0.4, 0.2, 0.1])
+    mesh.apply_translation([5.0, -3.0, 2.0])
+    (tmp_path / "box").mkdir()
+    mesh.export(tmp_path / "box" / f"box{suffix}")
+    spec = mesh_folder(tmp_path, extent=0.8, up=up)[0]
+    similarity = spec.to_canonical()
+    raw = load_mesh(tmp_path / "box" / f"box{suffix}").vertices
+    np.testing.assert_allclose(raw @ similarity[:3, :3].T + similarity[:3, 3], spec.load().vertices, atol=1e-12)
+    scale = np.cbrt(np.linalg.det(similarity[:3, :3]))   # a proper rotation times the scale (files store float32)
+    assert scale == pytest.approx(0.8 / 0.4, rel=1e-5)
+    np.testing.assert_allclose(similarity[:3, :3] @ similarity[:3, :3].T / scale ** 2, np.eye(3), atol=1e-12)
