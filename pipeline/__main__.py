@@ -67,7 +67,7 @@ def run_job(cfg: DictConfig, experiment: Experiment | None = None) -> dict:
 
     from pipeline.callbacks import job_parent_run
     from pipeline.experiment import Experiment
-    from pipeline.run_logging import log_experiment
+    from pipeline.run_logging import log_experiment, log_shapes, shapes_line
     from pipeline.tracking import JobRun, check_tracking_uri, resolve_tracking_uri, ui_hint
 
     experiment = experiment or Experiment(cfg)
@@ -88,6 +88,7 @@ def run_job(cfg: DictConfig, experiment: Experiment | None = None) -> dict:
                      tags={"obsguide.kind": "job"},
                      parent_run_id=parent["run_id"] if parent else None).start()
     figures: list[str] = []
+    meshes: list[str] = []
     try:
         _raise_if_interrupted()
         outcome = experiment.run()
@@ -99,6 +100,7 @@ def run_job(cfg: DictConfig, experiment: Experiment | None = None) -> dict:
         note = _perceptual_note(experiment)
         if run is not None:
             figures = log_experiment(run, experiment, outcome, metrics)
+            meshes = log_shapes(run, experiment)
             run.log_metrics({"peak_memory_mib": peak_memory_mib()})
             run.set_tags({"obsguide.perceptual_note": note})
             _raise_if_interrupted()
@@ -118,6 +120,8 @@ def run_job(cfg: DictConfig, experiment: Experiment | None = None) -> dict:
         print(f"compare runs: {ui_hint(uri, run.experiment_id)}")
         if figures:
             print("figures logged: " + ", ".join(figures))
+    if where := shapes_line(experiment, meshes):
+        print(where)
     return metrics
 
 

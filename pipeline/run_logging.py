@@ -4,9 +4,13 @@ declared figure as labelled grid pages (object id and the branch's CD under each
 from __future__ import annotations
 
 import hashlib
+import re
+import shutil
+import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
 from omegaconf import OmegaConf
 
 from pipeline.cache import canonical_json
@@ -83,3 +87,62 @@ def log_experiment(run: JobRun, experiment: Experiment, outcome: Outcome, metric
             run.log_artifact(page, f"figures/{name}")
             logged.append(f"figures/{name}/{page.name}")
     return logged
+
+
+_SAFE_FILE_NAME = re.compile(r"[A-Za-z0-9_+=-][A-Za-z0-9_.+=-]*")
+
+
+def shape_files(experiment: Experiment) -> dict[str, list[tuple[Path, str]]]:
+    """Each branch node's declared result meshes (`Stage.shapes`) as (cached file, file name in
+    the run) per object, by node name: the name is the object id, or its cache entry's name where
+    the id is not a safe file name, with the mesh's suffix."""
+    found = {}
+    for name, run in experiment.executor.runs.items():
+        if run.node.branch is None or not run.stage.shapes:
+            continue
+        files = []
+        for spec, entry in zip(experiment.objects, run.entries):
+            stem = spec.object_id if _SAFE_FILE_NAME.fullmatch(spec.object_id) else entry.name
+            for shape in run.stage.shapes:
+                suffix = Path(shape).suffix if len(run.stage.shapes) == 1 else f"_{shape}"
+                files.append((entry / shape, f"{stem}{suffix}"))
+        found[name] = files
+    return found
+
+
+def log_shapes(run: JobRun, experiment: Experiment) -> list[str]:
+    """With ``tracking.log_meshes``: every branch's decoded shapes as ``meshes/<node>/<object>.ply``
+    (canonical frame), and, for objects read from mesh files, ``meshes/to_file_frame.json``: the
+    4x4 similarity from the canonical frame back to each mesh file's own frame. Returns what it
+    logged (folders end in /)."""
+    if not experiment.cfg.tracking.get("log_meshes", False):
+        return []
+    folders = []
+    for name, files in shape_files(experiment).items():
+        with tempfile.TemporaryDirectory() as tmp:
+            for source, file_name in files:
+                shutil.copyfile(source, Path(tmp) / file_name)
+            run.log_artifact(tmp, f"meshes/{name}")
+        folders.append(f"meshes/{name}/")
+    frames = {spec.object_id: np.linalg.inv(spec.to_canonical()).tolist()
+              for spec in experiment.objects if spec.to_canonical is not None}
+    if frames:
+        run.log_dict({"about": "p_file = M @ [p_canonical, 1]: each object's canonical frame back to its mesh file's",
+                      "to_file_frame": frames}, "meshes/to_file_frame.json")
+        folders.append("meshes/to_file_frame.json")
+    return folders
+
+
+def shapes_line(experiment: Experiment, logged: list[str]) -> str:
+    """Where a run's shapes are: the folders logged to the run, else the cache folder holding the
+    method's decoded meshes, one entry per object ('' for a graph without result meshes)."""
+    files = shape_files(experiment)
+    if logged:
+        return f"meshes logged: {', '.join(logged)} (the shapes in the canonical frame)"
+    method = next((name for name, run in experiment.executor.runs.items() if name in files and run.node.branch == ""), None)
+    if method is None or not files[method]:
+        return ""
+    folder = files[method][0][0].parent.parent
+    shape = files[method][0][0].name
+    return (f"shapes: {folder}/*/{shape} (one cache entry per object; tracking.log_meshes=true logs them to the run "
+            f"as meshes/{method}/)")

@@ -52,6 +52,8 @@ class Stage:
             It never enters the key: batching must not change what is computed.
         figures: per-object PNG files the stage may write (a subset of what it writes, not
             required); the tracking logs them as labelled sheets.
+        shapes: per-object mesh files among ``writes`` that are a branch's result (the decoded
+            shape); with ``tracking.log_meshes`` the tracking logs them, one per object.
     """
 
     name: str
@@ -62,10 +64,11 @@ class Stage:
     doc: str = ""
     batch: str | None = None
     figures: tuple[str, ...] = ()
+    shapes: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         """Coerce lists to tuples and refuse declarations that would make keys ambiguous."""
-        for field in ("reads", "needs", "writes", "figures"):
+        for field in ("reads", "needs", "writes", "figures", "shapes"):
             object.__setattr__(self, field, tuple(getattr(self, field)))
         if not _NAME_RE.match(self.name):
             raise ValueError(f"stage name {self.name!r} is not an identifier")
@@ -81,6 +84,9 @@ class Stage:
                 raise ValueError(f"stage {self.name}: bad upstream stage name {dep!r}")
         for file_name in (*self.writes, *self.figures):
             _check_relative_file(self.name, file_name)
+        undeclared = sorted(set(self.shapes) - set(self.writes))
+        if undeclared:
+            raise ValueError(f"stage {self.name}: shapes {undeclared} are not among the files it writes")
         if self.batch is not None:
             _check_read_key(self.name, self.batch)
 

@@ -37,7 +37,7 @@ NON_NEGATIVE = ("guidance.lambda_g", "guidance.lambda_f", "guidance.lambda_v", "
 BOOLEANS = ("guidance.through_network", "guidance.fill_closed", "guidance.normalize_grad", "guidance.background_rays",
             "guidance.likelihoods.voxel.background", "guidance.likelihoods.subvoxel.background",
             "score.chamfer.squared", "score.chamfer.sd_squared", "score.figures", "summary.prior_baseline",
-            "tracking.enabled", "backbone.tiny_test_model")
+            "tracking.enabled", "tracking.log_meshes", "backbone.tiny_test_model")
 """Switches: a value other than true or false (`through_network=flase`, `figures=off`) is a
 non-empty string, which Python reads as true; keys a config does not have are skipped."""
 

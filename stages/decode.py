@@ -66,7 +66,7 @@ def stage(cfg: DictConfig) -> Stage:
     reads = BASE_READS + (FILL_READS if fill else ()) + closed
     writes = ("logits.npy", "pred.glb", "pred.ply") + ((FILL_FILE,) if fill else ())
     return Stage(name="decode", version=3, reads=reads, needs=("sample", "render_observations"), writes=writes,
-                 batch="backbone.batch_size",
+                 batch="backbone.batch_size", shapes=("pred.ply",),
                  doc="Occupancy logits (hidden cavities filled for guided methods) and a coloured marching-cubes mesh.")
 
 

@@ -60,6 +60,26 @@ def test_rerun_recomputes_nothing_and_prior_is_free(store):
     assert prior["metrics.computed.observations"] != prior["metrics.computed.observations"], "prior scores no rays"
 
 
+def test_a_run_says_where_its_shapes_are_and_logs_them_on_request(store):
+    """Every run names the cache folder of the method's meshes; with tracking.log_meshes=true each
+    branch's decoded shapes are logged to the run (meshes/<node>/<object>.ply), a cached run too."""
+    plain = run_pipeline(["debug=default"], store)
+    assert plain.returncode == 0, plain.stderr[-3000:]
+    where = next(line for line in plain.stdout.splitlines() if line.startswith("shapes: "))
+    pattern = Path(where.split()[1])
+    assert pattern.name == "pred.ply" and len(list(pattern.parent.parent.glob("*/pred.ply"))) == 2
+    proc = run_pipeline(["debug=default", "tracking.log_meshes=true"], store)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "meshes logged: meshes/decode_prior/, meshes/decode/ (" in proc.stdout
+    artifacts = Path(_runs(store, "obsguide").sort_values("start_time").iloc[-1]["artifact_uri"].replace("file://", ""))
+    import trimesh
+    for node in ("decode", "decode_prior"):
+        shapes = sorted((artifacts / "meshes" / node).iterdir())
+        assert [p.name for p in shapes] == ["00_alarm_clock.ply", "01_backpack.ply"]
+        assert all(len(trimesh.load(p, force="mesh").faces) > 100 for p in shapes)
+    assert not (artifacts / "meshes" / "to_file_frame.json").exists(), "generated objects have no file frame"
+
+
 def test_bad_override_fails_before_work(store, tmp_path):
     proc = run_pipeline(["debug=default", "sampler.steps=-2"], tmp_path)
     assert proc.returncode != 0 and "sampler.steps" in proc.stderr

@@ -3,3 +3,4 @@ enabled: true
 uri: null
 experiment: obsguide
 sweep_name: null
+log_meshes: false   # log each branch's decoded shapes to the run: meshes/<node>/<object>.ply (canonical frame, z up)

@@ -207,3 +207,49 @@ def test_sweep_callback_opens_and_summarises_a_parent_run(uri: str, client, tmp_
     rows = list(csv.DictReader(io.StringIO((Path(parent.info.artifact_uri) / "summary.csv").read_text())))
     summary = [(row["run_name"], row["status"], row["y"]) for row in rows]
     assert summary == [("x=1", "FINISHED", "10.0"), ("x=2", "FINISHED", "20.0")]
+
+
+class _RecordingRun:
+    """Stands in for a JobRun: records what log_shapes hands to MLflow."""
+
+    def __init__(self) -> None:
+        self.folders: dict[str, list[str]] = {}
+        self.dicts: dict[str, dict] = {}
+
+    def log_artifact(self, path, artifact_path=None) -> None:
+        self.folders[artifact_path] = sorted(p.name for p in Path(path).iterdir())
+
+    def log_dict(self, obj, artifact_file) -> None:
+        self.dicts[artifact_file] = obj
+
+
+def test_logged_shapes_come_with_each_mesh_files_frame(tmp_path: Path) -> None:
+    """tracking.log_meshes on a mesh folder: each branch's shapes under meshes/<node>/, named by
+    object, and to_file_frame.json, whose similarity takes the canonical mesh onto the file's."""
+    import numpy as np
+    import trimesh
+
+    from pipeline.experiment import Experiment
+    from pipeline.run_logging import log_shapes
+    from tests.conftest import compose_config
+
+    box = trimesh.creation.box([0.4, 0.2, 0.1])
+    box.apply_translation([5.0, -3.0, 2.0])
+    (tmp_path / "meshes" / "my box").mkdir(parents=True)
+    box.export(tmp_path / "meshes" / "my box" / "box.obj")
+    cfg = compose_config(["debug=default", f"paths.outputs={tmp_path / 'out'}", "dataset=mesh_folder",
+                          f"dataset.root={tmp_path / 'meshes'}", "dataset.num_objects=1", "tracking.log_meshes=true"])
+    experiment = Experiment(cfg, progress=False)
+    ex = experiment.executor
+    ex.runs = ex.resolve()
+    for node in ("decode", "decode_prior"):
+        ex.runs[node].entries[0].mkdir(parents=True)
+        (ex.runs[node].entries[0] / "pred.ply").write_bytes(b"ply")
+    run = _RecordingRun()
+    logged = log_shapes(run, experiment)
+    entry = ex.runs["decode"].entries[0].name
+    assert run.folders == {"meshes/decode_prior": [f"{entry}.ply"], "meshes/decode": [f"{entry}.ply"]}, "an unsafe id: its entry"
+    assert logged == ["meshes/decode_prior/", "meshes/decode/", "meshes/to_file_frame.json"]
+    back = np.array(run.dicts["meshes/to_file_frame.json"]["to_file_frame"]["my box"])
+    moved_back = experiment.objects[0].load().vertices @ back[:3, :3].T + back[:3, 3]
+    np.testing.assert_allclose([moved_back.min(axis=0), moved_back.max(axis=0)], box.bounds, atol=1e-9)
