@@ -10,6 +10,7 @@ import io
 from pathlib import Path
 
 import hydra
+from hydra.utils import instantiate
 import numpy as np
 import torch
 import trimesh
@@ -20,7 +21,7 @@ from pipeline import config as _config  # noqa: F401  (registers ${repo_root:})
 from pipeline.cache import atomic_write_bytes
 from pipeline.experiment import Experiment
 from pipeline.graph import BASELINE_PREFIX, METHOD_PREFIX, RENDER
-from pipeline.validate import bad_input_exits
+from pipeline.validate import bad_input_exits, validate
 from stages.datasets.meshing import load_mesh
 from stages.metrics.heatmaps import render_views
 from stages.rendering.cameras import orbit_camera
@@ -66,13 +67,23 @@ def check_figure(figure: DictConfig) -> None:
                           f"(e.g. figure.out={Path(figure.out) / 'overview.png'})")
 
 
+def figure_object_count(cfg: DictConfig) -> int:
+    """How many objects the figure shows: ``figure.objects``, fewer when ``dataset.num_objects``
+    asks for fewer, and at most what the dataset holds (after ``dataset.objects``) unless
+    ``dataset.num_objects`` was given, whose own check then names it."""
+    if cfg.dataset.num_objects is not None:
+        return min(cfg.figure.objects, cfg.dataset.num_objects)
+    validate(cfg)
+    return min(cfg.figure.objects, len(instantiate(cfg.dataset, _convert_="all").load()))
+
+
 @hydra.main(config_path="../conf", config_name="figure", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     """Run (or reuse) the experiment on the first objects and draw ground truth | prior | method."""
     with bad_input_exits():
         check_figure(cfg.figure)
         with open_dict(cfg):
-            cfg.dataset.num_objects = cfg.figure.objects
+            cfg.dataset.num_objects = figure_object_count(cfg)
             cfg.summary.prior_baseline = True
         experiment = Experiment(cfg)
     torch.set_num_threads(cfg.threads)

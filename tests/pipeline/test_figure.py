@@ -26,3 +26,22 @@ def test_an_out_below_a_file_or_at_a_folder_is_refused_and_the_default_is_accept
     with pytest.raises(ConfigError, match=r"figure\.out=.*: is a folder; give the picture's file name"):
         check_figure(compose_config([f"figure.out={tmp_path}"], name="figure").figure)
     check_figure(compose_config([], name="figure").figure)
+
+
+def test_a_dataset_smaller_than_the_figure_is_drawn_whole(tmp_path):
+    """figure.objects=4 (the default) on a folder of two meshes was refused naming
+    dataset.num_objects, a key the user never set; now the figure shows both. A num_objects the
+    user gives still caps it and is still checked by the experiment."""
+    import trimesh
+
+    from pipeline.figure import figure_object_count
+
+    for name in ("a", "b"):
+        (tmp_path / name).mkdir()
+        trimesh.creation.box([0.3, 0.2, 0.1]).export(tmp_path / name / "m.obj")
+    folder = ["dataset=mesh_folder", f"dataset.root={tmp_path}"]
+    assert figure_object_count(compose_config(folder, name="figure")) == 2
+    assert figure_object_count(compose_config([*folder, "dataset.num_objects=1"], name="figure")) == 1
+    assert figure_object_count(compose_config([*folder, "dataset.num_objects=5"], name="figure")) == 4
+    assert figure_object_count(compose_config([], name="figure")) == 4
+    assert figure_object_count(compose_config(["figure.objects=40"], name="figure")) == 30
