@@ -144,5 +144,5 @@ def shapes_line(experiment: Experiment, logged: list[str]) -> str:
         return ""
     folder = files[method][0][0].parent.parent
     shape = files[method][0][0].name
-    return (f"shapes: {folder}/*/{shape} (one cache entry per object; tracking.log_meshes=true logs them to the run "
-            f"as meshes/{method}/)")
+    return (f"shapes: {folder}/*/{shape} (canonical frame, one cache entry per object; tracking.log_meshes=true "
+            f"logs them to the run as meshes/{method}/)")
