@@ -176,6 +176,9 @@ def validate(cfg: DictConfig) -> None:
     if cfg.observations.source == "files":
         _require(cfg.observations.get("frame") in OBSERVATION_FRAMES, "observations.frame", cfg.observations.get("frame"),
                  f"must be one of {OBSERVATION_FRAMES}")
+        _require(cfg.dataset.get("graph") != "capture", "observations.source", "files",
+                 f"dataset={cfg.dataset.name} takes its rays from each capture's own depth, in a frame it estimates; "
+                 "the files would replace them (leave observations at its default)")
     component(cfg, "dataset")
     component(cfg, "method")
     component(cfg, "backbone")

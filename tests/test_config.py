@@ -170,6 +170,13 @@ def test_inner_steps_through_the_network_are_refused_before_any_work():
         validate(compose_config(["guidance.inner_steps=2", "guidance.through_network=true"]))
 
 
+def test_observation_files_for_captures_are_refused_before_any_work():
+    """A capture's rays come from its own depth, in the frame the capture graph estimates; files
+    given with dataset=captures silently replaced them."""
+    with pytest.raises(ConfigError, match=r"observations\.source='files': dataset=captures takes its rays"):
+        validate(compose_config(["dataset=captures", "dataset.root=/any", "observations=files", "observations.root=/any"]))
+
+
 def test_a_view_size_the_tiny_backbone_cannot_pool_is_refused_before_any_work(tmp_path):
     from pipeline.experiment import Experiment
 
