@@ -1,5 +1,6 @@
-# Any folder of meshes: every sub-folder holding one mesh file (obj/glb/ply/stl/off) is an object,
-# named after the sub-folder (any name, spaces and non-ASCII letters included).
+# Any folder of meshes: every mesh file (obj/glb/gltf/ply/stl/off) directly in it is an object named
+# after its stem, and every sub-folder holding one mesh file is an object named after the sub-folder
+# (any name, spaces and non-ASCII letters included).
 _target_: stages.datasets.loaders.MeshFolder
 name: mesh_folder
 root: ???             # required: dataset.root=/path/to/folder

@@ -79,8 +79,11 @@ SOURCE_SUFFIXES = (".mtl", ".bin", ".png", ".jpg", ".jpeg", ".webp", ".tga", ".b
 """Files beside a mesh that it may read (materials, glTF buffers, textures): they enter its fingerprint."""
 
 
-def _folder_object(oid: str, mesh_path: Path, extent: float, up: str) -> ObjectSpec:
-    siblings = [p for p in mesh_path.parent.rglob("*") if p.is_file() and p.suffix.lower() in SOURCE_SUFFIXES]
+def _folder_object(oid: str, mesh_path: Path, extent: float, up: str, siblings: list[Path] | None = None) -> ObjectSpec:
+    """One object read from a mesh file; ``siblings`` (default: the material and texture files
+    under the mesh's folder) enter its fingerprint with the mesh."""
+    if siblings is None:
+        siblings = [p for p in mesh_path.parent.rglob("*") if p.is_file() and p.suffix.lower() in SOURCE_SUFFIXES]
     load_mesh(mesh_path)
     axis = file_up(mesh_path, up)
     return ObjectSpec(oid, _file_fingerprint([mesh_path, *siblings]) + f"{extent}{axis}",
@@ -103,21 +106,32 @@ def gso30(root: str | Path, extent: float = 0.9, names: tuple[str, ...] = GSO30_
 
 
 def mesh_folder(root: str | Path, extent: float = 0.9, up: str = "auto") -> list[ObjectSpec]:
-    """Every sub-folder of ``root`` holding exactly one mesh file is an object, turned so that the
-    file's up axis (``up``, or under ``auto`` +y for glTF and +z otherwise: ``file_up``) is the
-    canonical +z."""
+    """The objects of a folder of meshes: every sub-folder of ``root`` holding exactly one mesh
+    file (named after the sub-folder), and every mesh file directly in ``root`` (named after its
+    stem), in name order; each is turned so that the file's up axis (``up``, or under ``auto`` +y
+    for glTF and +z otherwise: ``file_up``) is the canonical +z. A file directly in ``root`` may
+    read any material or texture beside it, so all of those enter its fingerprint."""
     root = _existing_dir(root)
-    specs = []
+    found: dict[str, tuple[Path, list[Path] | None]] = {}
+    loose = sorted(p for p in root.iterdir() if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
+    beside = [p for p in root.iterdir() if p.is_file() and p.suffix.lower() in SOURCE_SUFFIXES]
+    for mesh_path in loose:
+        if mesh_path.stem in found:
+            raise MeshError(f"{root} holds two mesh files named {mesh_path.stem!r} ({found[mesh_path.stem][0].name}, "
+                            f"{mesh_path.name}); keep one")
+        found[mesh_path.stem] = (mesh_path, beside)
     for sub in sorted(p for p in root.iterdir() if p.is_dir()):
         meshes = sorted(p for p in sub.rglob("*") if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
         if not meshes:
             continue
         if len(meshes) > 1:
             raise MeshError(f"object folder {sub} holds {len(meshes)} mesh files ({', '.join(m.name for m in meshes)}); expected one")
-        specs.append(_folder_object(sub.name, meshes[0], extent, up))
-    if not specs:
-        raise MeshError(f"no object folders with a mesh file ({', '.join(MESH_SUFFIXES)}) under {root}")
-    return specs
+        if sub.name in found:
+            raise MeshError(f"object {sub.name!r} is both the folder {sub} and the file {found[sub.name][0]}; keep one")
+        found[sub.name] = (meshes[0], None)
+    if not found:
+        raise MeshError(f"no mesh file ({', '.join(MESH_SUFFIXES)}) in {root} or in a sub-folder of it")
+    return [_folder_object(name, mesh_path, extent, up, siblings) for name, (mesh_path, siblings) in sorted(found.items())]
 
 
 def _existing_dir(root: str | Path | None) -> Path:

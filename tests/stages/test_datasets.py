@@ -368,3 +368,26 @@ def test_the_file_frames_similarity_moves_the_file_onto_the_canonical_mesh(tmp_p
     scale = np.cbrt(np.linalg.det(similarity[:3, :3]))   # a proper rotation times the scale (files store float32)
     assert scale == pytest.approx(0.8 / 0.4, rel=1e-5)
     np.testing.assert_allclose(similarity[:3, :3] @ similarity[:3, :3].T / scale ** 2, np.eye(3), atol=1e-12)
+
+
+def test_mesh_files_directly_in_the_folder_are_objects_too(tmp_path):
+    """A folder of loose mesh files (chair.obj, mug.glb) was refused ("no object folders"); each
+    is now an object named after its stem, beside the sub-folder objects, in name order. A texture
+    beside loose files may belong to any of them, so it enters every loose object's fingerprint."""
+    trimesh.creation.box((2.0, 1.0, 1.0)).export(tmp_path / "chair.obj")
+    trimesh.creation.icosphere().export(tmp_path / "mug.glb")
+    _write(tmp_path / "bowl", "m.ply", trimesh.creation.icosphere(radius=3.0))
+    specs = mesh_folder(tmp_path)
+    assert [s.object_id for s in specs] == ["bowl", "chair", "mug"]
+    assert np.isclose((specs[1].load().bounds[1] - specs[1].load().bounds[0]).max(), 0.9)
+    before = {s.object_id: s.fingerprint for s in specs}
+    (tmp_path / "wood.png").write_bytes(b"texture")
+    after = {s.object_id: s.fingerprint for s in mesh_folder(tmp_path)}
+    assert after["bowl"] == before["bowl"] and after["chair"] != before["chair"] and after["mug"] != before["mug"]
+    trimesh.creation.box().export(tmp_path / "chair.stl")
+    with pytest.raises(MeshError, match=r"two mesh files named 'chair' \(chair\.obj, chair\.stl\)"):
+        mesh_folder(tmp_path)
+    (tmp_path / "chair.stl").unlink()
+    _write(tmp_path / "mug", "m.obj", trimesh.creation.box())
+    with pytest.raises(MeshError, match=r"object 'mug' is both the folder .* and the file .*mug\.glb"):
+        mesh_folder(tmp_path)
