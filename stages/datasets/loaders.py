@@ -113,7 +113,7 @@ def mesh_folder(root: str | Path, extent: float = 0.9, up: str = "auto") -> list
     read any material or texture beside it, so all of those enter its fingerprint."""
     root = _existing_dir(root)
     found: dict[str, tuple[Path, list[Path] | None]] = {}
-    loose = sorted(p for p in root.iterdir() if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
+    loose = sorted(p for p in root.iterdir() if _is_mesh_file(p))
     beside = [p for p in root.iterdir() if p.is_file() and p.suffix.lower() in SOURCE_SUFFIXES]
     for mesh_path in loose:
         if mesh_path.stem in found:
@@ -121,7 +121,7 @@ def mesh_folder(root: str | Path, extent: float = 0.9, up: str = "auto") -> list
                             f"{mesh_path.name}); keep one")
         found[mesh_path.stem] = (mesh_path, beside)
     for sub in sorted(p for p in root.iterdir() if p.is_dir()):
-        meshes = sorted(p for p in sub.rglob("*") if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
+        meshes = sorted(p for p in sub.rglob("*") if _is_mesh_file(p))
         if not meshes:
             continue
         if len(meshes) > 1:
@@ -132,6 +132,12 @@ def mesh_folder(root: str | Path, extent: float = 0.9, up: str = "auto") -> list
     if not found:
         raise MeshError(f"no mesh file ({', '.join(MESH_SUFFIXES)}) in {root} or in a sub-folder of it")
     return [_folder_object(name, mesh_path, extent, up, siblings) for name, (mesh_path, siblings) in sorted(found.items())]
+
+
+def _is_mesh_file(path: Path) -> bool:
+    """A mesh file by its suffix, unless hidden: macOS archives put a '._chair.obj' of metadata
+    beside every 'chair.obj', which is no mesh."""
+    return path.is_file() and path.suffix.lower() in MESH_SUFFIXES and not path.name.startswith(".")
 
 
 def _existing_dir(root: str | Path | None) -> Path:

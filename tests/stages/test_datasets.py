@@ -377,8 +377,10 @@ def test_mesh_files_directly_in_the_folder_are_objects_too(tmp_path):
     trimesh.creation.box((2.0, 1.0, 1.0)).export(tmp_path / "chair.obj")
     trimesh.creation.icosphere().export(tmp_path / "mug.glb")
     _write(tmp_path / "bowl", "m.ply", trimesh.creation.icosphere(radius=3.0))
+    (tmp_path / "._chair.obj").write_bytes(b"\x00\x05\x16\x07 macOS metadata")
+    (tmp_path / "bowl" / "._m.ply").write_bytes(b"\x00\x05\x16\x07 macOS metadata")
     specs = mesh_folder(tmp_path)
-    assert [s.object_id for s in specs] == ["bowl", "chair", "mug"]
+    assert [s.object_id for s in specs] == ["bowl", "chair", "mug"], "hidden files are no meshes"
     assert np.isclose((specs[1].load().bounds[1] - specs[1].load().bounds[0]).max(), 0.9)
     before = {s.object_id: s.fingerprint for s in specs}
     (tmp_path / "wood.png").write_bytes(b"texture")
