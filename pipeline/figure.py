@@ -10,10 +10,10 @@ import io
 from pathlib import Path
 
 import hydra
-from hydra.utils import instantiate
 import numpy as np
 import torch
 import trimesh
+from hydra.utils import instantiate
 from omegaconf import DictConfig, open_dict
 from PIL import Image, ImageDraw, ImageFont
 
