@@ -52,6 +52,9 @@ def test_rerun_recomputes_nothing_and_prior_is_free(store):
     assert first["metrics.seconds.sample"] > 0 and first["metrics.seconds.align_score"] > 0, "a run logs where its time went"
     assert all(last[c.replace(".computed.", ".seconds.")] == 0 for c in computed)
     assert sorted((store / "cache" / "_figures").iterdir()) == drawn and drawn and "figures logged: figures/" in proc.stdout, "a cached run logs the pages drawn before"
+    where = next(line for line in proc.stdout.splitlines() if line.startswith("shapes: "))
+    pattern = Path(where.split()[1])
+    assert pattern.name == "pred.ply" and len(list(pattern.parent.parent.glob("*/pred.ply"))) == 2, "where the shapes are"
     proc = run_pipeline(["debug=default", "method=prior"], store)
     assert proc.returncode == 0, proc.stderr[-3000:]
     prior = _runs(store, "obsguide").sort_values("start_time").iloc[-1]
@@ -60,14 +63,9 @@ def test_rerun_recomputes_nothing_and_prior_is_free(store):
     assert prior["metrics.computed.observations"] != prior["metrics.computed.observations"], "prior scores no rays"
 
 
-def test_a_run_says_where_its_shapes_are_and_logs_them_on_request(store):
-    """Every run names the cache folder of the method's meshes; with tracking.log_meshes=true each
-    branch's decoded shapes are logged to the run (meshes/<node>/<object>.ply), a cached run too."""
-    plain = run_pipeline(["debug=default"], store)
-    assert plain.returncode == 0, plain.stderr[-3000:]
-    where = next(line for line in plain.stdout.splitlines() if line.startswith("shapes: "))
-    pattern = Path(where.split()[1])
-    assert pattern.name == "pred.ply" and len(list(pattern.parent.parent.glob("*/pred.ply"))) == 2
+def test_a_run_logs_its_shapes_on_request(store):
+    """With tracking.log_meshes=true each branch's decoded shapes are logged to the run
+    (meshes/<node>/<object>.ply), a cached run's too."""
     proc = run_pipeline(["debug=default", "tracking.log_meshes=true"], store)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "meshes logged: meshes/decode_prior/, meshes/decode/ (" in proc.stdout
