@@ -9,6 +9,7 @@ safe slug of its id plus a hash, so ids never have to be valid file names.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import re
 from abc import ABC, abstractmethod
@@ -34,7 +35,7 @@ GSO30_NAMES = ("alarm", "backpack", "bell", "blocks", "chicken", "cream", "eleph
 class ObjectSpec:
     """One object: its id, a fingerprint of its source (for cache keys), a mesh loader and, for an
     object read from a mesh file, the similarity from that file's frame to the canonical frame
-    (``to_canonical``; None for objects generated in the canonical frame)."""
+    (``to_canonical``, computed once; None for objects generated in the canonical frame)."""
 
     object_id: str
     fingerprint: str
@@ -88,7 +89,7 @@ def _folder_object(oid: str, mesh_path: Path, extent: float, up: str, siblings: 
     axis = file_up(mesh_path, up)
     return ObjectSpec(oid, _file_fingerprint([mesh_path, *siblings]) + f"{extent}{axis}",
                       lambda: normalize_to_canonical(to_z_up(load_mesh(mesh_path), axis), extent),
-                      lambda: canonical_similarity(load_mesh(mesh_path), axis, extent))
+                      functools.cache(lambda: canonical_similarity(load_mesh(mesh_path), axis, extent)))
 
 
 def gso30(root: str | Path, extent: float = 0.9, names: tuple[str, ...] = GSO30_NAMES,
