@@ -135,7 +135,8 @@ def log_shapes(run: JobRun, experiment: Experiment) -> list[str]:
 
 def shapes_line(experiment: Experiment, logged: list[str]) -> str:
     """Where a run's shapes are: the folders logged to the run, else the cache folder holding the
-    method's decoded meshes, one entry per object ('' for a graph without result meshes)."""
+    method's decoded meshes, one entry per object, and how to log them ('' for a graph without
+    result meshes)."""
     files = shape_files(experiment)
     if logged:
         return f"meshes logged: {', '.join(logged)} (the shapes in the canonical frame)"
@@ -144,5 +145,6 @@ def shapes_line(experiment: Experiment, logged: list[str]) -> str:
         return ""
     folder = files[method][0][0].parent.parent
     shape = files[method][0][0].name
-    return (f"shapes: {folder}/*/{shape} (canonical frame, one cache entry per object; tracking.log_meshes=true "
-            f"logs them to the run as meshes/{method}/)")
+    logging = (f"tracking.log_meshes=true logs them to the run as meshes/{method}/" if experiment.cfg.tracking.enabled
+               else "no run is tracked, tracking.enabled=false")
+    return f"shapes: {folder}/*/{shape} (canonical frame, one cache entry per object; {logging})"

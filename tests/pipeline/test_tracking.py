@@ -253,3 +253,21 @@ def test_logged_shapes_come_with_each_mesh_files_frame(tmp_path: Path) -> None:
     back = np.array(run.dicts["meshes/to_file_frame.json"]["to_file_frame"]["my box"])
     moved_back = experiment.objects[0].load().vertices @ back[:3, :3].T + back[:3, 3]
     np.testing.assert_allclose([moved_back.min(axis=0), moved_back.max(axis=0)], box.bounds, atol=1e-9)
+
+
+@pytest.mark.parametrize("tracked", [True, False])
+def test_the_shapes_line_says_how_to_log_the_shapes_only_where_a_run_is_tracked(tmp_path: Path, tracked: bool) -> None:
+    """Without a logged mesh the line names the cache folder of the method's shapes; it points to
+    tracking.log_meshes only when tracking is on (with tracking off that key logs nothing)."""
+    from pipeline.experiment import Experiment
+    from pipeline.run_logging import shapes_line
+    from tests.conftest import compose_config
+
+    cfg = compose_config(["debug=default", f"paths.outputs={tmp_path}", f"tracking.enabled={str(tracked).lower()}"])
+    experiment = Experiment(cfg, progress=False)
+    experiment.executor.runs = experiment.executor.resolve()
+    line = shapes_line(experiment, [])
+    folder = experiment.executor.runs["decode"].entries[0].parent
+    assert line.startswith(f"shapes: {folder}/*/pred.ply (canonical frame")
+    assert ("tracking.log_meshes=true logs them to the run as meshes/decode/" in line) == tracked
+    assert ("tracking.enabled=false" in line) != tracked
