@@ -5,7 +5,7 @@ defaults:
 figure:
   objects: 4                         # the first N objects of the dataset
   size: 160                          # pixels per rendered cell
-  out: ${repo_root:}/docs/figures/overview.png
+  out: ${paths.outputs}/figures/overview.png   # the README's picture: figure.out=docs/figures/overview.png (from the repository)
 tracking:
   enabled: false
 hydra:

@@ -45,3 +45,15 @@ def test_a_dataset_smaller_than_the_figure_is_drawn_whole(tmp_path):
     assert figure_object_count(compose_config([*folder, "dataset.num_objects=5"], name="figure")) == 4
     assert figure_object_count(compose_config([], name="figure")) == 4
     assert figure_object_count(compose_config(["figure.objects=40"], name="figure")) == 30
+
+
+def test_the_figure_goes_to_the_outputs_folder_unless_told_otherwise(tmp_path):
+    """By default the picture lands under paths.outputs: a figure of one's own data or of a
+    debug run replaced the README's tracked docs/figures/overview.png."""
+    from pathlib import Path
+
+    from pipeline.config import REPO_ROOT
+
+    cfg = compose_config([f"paths.outputs={tmp_path}"], name="figure")
+    assert Path(cfg.figure.out) == tmp_path / "figures" / "overview.png"
+    assert not Path(compose_config([], name="figure").figure.out).is_relative_to(REPO_ROOT / "docs")
