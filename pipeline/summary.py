@@ -105,10 +105,14 @@ def observation_line(counts: dict[str, dict]) -> str:
     if not counts:
         return ""
     t = observation_totals(counts)
-    worst = max(counts.items(), key=lambda kv: kv[1].get("dropped_nonfinite", 0) + kv[1].get("dropped_invalid_depth", 0))
+    def dropped(item: tuple[str, dict]) -> int:
+        return item[1].get("dropped_nonfinite", 0) + item[1].get("dropped_invalid_depth", 0)
+
+    worst = max(counts.items(), key=dropped)
+    where = f"most in {worst[1]['file']}; " if dropped(worst) else ""
     line = (f"observation files: {int(t['observations.rays'])} rays kept; dropped {int(t['observations.dropped_nonfinite'])} "
             f"non-finite points and {int(t['observations.dropped_invalid_depth'])} negative or non-finite depth pixels "
-            f"(most in {worst[1]['file']}; per file: observations.csv)")
+            f"({where}per file: observations.csv)")
     among = int(t.get("observations.origins_among_points", 0))
     if among:
         line += (f"; {among} rays start inside the bounding box of their object's points and claim its inside free "

@@ -150,7 +150,10 @@ def test_invalid_depth_pixels_are_counted_and_a_mostly_invalid_view_is_refused(t
     assert bad > 0 and rays.dropped_invalid_depth == bad and len(rays) == 32 * 32 - bad
     counts = {"obj": {"file": path.name, **rays.counts()}}
     assert observation_totals(counts)["observations.dropped_invalid_depth"] == bad
-    assert f"{bad} negative or non-finite depth pixels" in observation_line(counts)
+    assert f"{bad} negative or non-finite depth pixels (most in some_bad.json; " in observation_line(counts)
+    clean = {"a": {"file": "a.npz", **load_user_observation(_depth_file(tmp_path, "a", 0.0)[0]).counts()}}
+    assert observation_line(clean).endswith("0 negative or non-finite depth pixels (per file: observations.csv)"), \
+        "with nothing dropped no file is named as the worst"
     worse, _ = _depth_file(tmp_path, "mostly_bad", 0.6)
     with pytest.raises(ValueError, match=r"mostly_bad\.json.*negative or non-finite"):
         load_user_observation(worse)
