@@ -30,8 +30,8 @@ from hydra import compose
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
-from pipeline.sweeps import (comparison_plot, comparison_rows, rows_csv, rows_markdown, swept_keys, sweep_description,
-                             sweep_jobs, sweep_name)
+from pipeline.sweeps import (SEED_KEY, comparison_plot, comparison_rows, rows_csv, rows_markdown, seed_means, swept_keys,
+                             sweep_description, sweep_jobs, sweep_name)
 from pipeline.validate import ConfigError, validate
 from pipeline.tracking import (
     PARENT_RUN_ENV,
@@ -77,7 +77,8 @@ def _summary_csv(runs: list[Any]) -> str:
 
 def _log_comparison(parent: JobRun, children: list[Any]) -> None:
     """The parent's comparison of its children: comparison.{csv,md}, an MLflow table and
-    comparison_cd.png (CD against each swept key)."""
+    comparison_cd.png (CD against each swept key); a sweep over ``seed`` also by_setting.{csv,md}
+    (each setting's mean and spread over its seeds), and its plot shows those means."""
     import tempfile
 
     keys = getattr(parent, "swept", [])
@@ -88,8 +89,15 @@ def _log_comparison(parent: JobRun, children: list[Any]) -> None:
     parent.log_text(rows_markdown(rows, f"{parent.run_name}: one row per run"), "comparison/comparison.md")
     columns = list(dict.fromkeys(c for r in rows for c in r))
     parent.log_table({c: [r.get(c) for r in rows] for c in columns}, "comparison/comparison_table.json")
+    plotted, plot_keys = rows, keys
+    if any(k.lstrip("+~") == SEED_KEY for k in keys):
+        plotted, plot_keys = seed_means(rows, keys), [k for k in keys if k.lstrip("+~") != SEED_KEY]
+        parent.log_text(rows_csv(plotted), "comparison/by_setting.csv")
+        parent.log_text(rows_markdown(plotted, f"{parent.run_name}: one row per setting, mean ± sample standard "
+                                               "deviation over its finished benchmark seeds"),
+                        "comparison/by_setting.md")
     with tempfile.TemporaryDirectory() as tmp:
-        plot = comparison_plot(rows, keys, Path(tmp) / "comparison_cd.png")
+        plot = comparison_plot(plotted, plot_keys, Path(tmp) / "comparison_cd.png")
         if plot:
             parent.log_artifact(str(plot), "comparison")
 

@@ -6,13 +6,17 @@ named after the sweep (``tracking.sweep_name``, else the swept keys joined by " 
 description lists the grid and the command line, and each child is named by its own values of
 the swept keys only (``lambda_g=64, through_network=false``): never by paths, tracking or
 debug settings. The parent's comparison: one row per child with its swept values and main
-metrics (CSV, Markdown, an MLflow table) and a plot of CD against each swept key.
+metrics (CSV, Markdown, an MLflow table) and a plot of CD against each swept key. A sweep over
+``seed`` (benchmark seeds: views, noise and scoring samples, not a setting) also gets one row per
+setting, each metric's mean and sample standard deviation over its finished seeds, and the plot
+shows those means with the spread as error bars.
 """
 from __future__ import annotations
 
 import csv
 import io
 import math
+import statistics
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -115,6 +119,32 @@ def comparison_rows(children: list[Any], keys: list[str]) -> list[dict]:
     return rows
 
 
+SEED_KEY = "seed"
+
+
+def seed_means(rows: list[dict], keys: list[str]) -> list[dict]:
+    """One row per setting (the swept values other than ``seed``), in first-seen order: ``seeds``,
+    how many finished runs it has, and each main metric's mean and, over two or more of them,
+    ``<metric>_std`` (sample standard deviation). Unfinished runs are left out."""
+    settings = [k.lstrip("+~") for k in keys if k.lstrip("+~") != SEED_KEY]
+    groups: dict[tuple, list[dict]] = {}
+    for row in rows:
+        if row.get("status") == "FINISHED":
+            groups.setdefault(tuple(row.get(k, "") for k in settings), []).append(row)
+    means = []
+    for values, group in groups.items():
+        row = {"setting": ", ".join(f"{k}={v}" for k, v in zip(settings, values)) or "all", **dict(zip(settings, values)),
+               "seeds": len(group)}
+        for metric in MAIN_METRICS:
+            found = [r[metric] for r in group if isinstance(r.get(metric), float) and math.isfinite(r[metric])]
+            if found:
+                row[metric] = statistics.mean(found)
+                if len(found) > 1:
+                    row[f"{metric}_std"] = statistics.stdev(found)
+        means.append(row)
+    return means
+
+
 def rows_csv(rows: list[dict]) -> str:
     """The comparison as CSV."""
     columns = list(dict.fromkeys(c for r in rows for c in r))
@@ -125,18 +155,20 @@ def rows_csv(rows: list[dict]) -> str:
     return out.getvalue()
 
 
-def _cell(value: Any) -> str:
-    return f"{value:.4g}" if isinstance(value, float) else str(value)
+def _cell(value: Any, spread: Any = None) -> str:
+    text = f"{value:.4g}" if isinstance(value, float) else str(value)
+    return f"{text} ± {spread:.2g}" if isinstance(spread, float) else text
 
 
 def rows_markdown(rows: list[dict], title: str) -> str:
-    """The comparison as a Markdown table, best CD in bold."""
-    columns = list(dict.fromkeys(c for r in rows for c in r))
+    """The comparison as a Markdown table, best CD in bold; a metric's ``<metric>_std`` (seed
+    means) is shown in its cell as ``mean ± std``."""
+    columns = [c for c in dict.fromkeys(c for r in rows for c in r) if not c.endswith("_std")]
     finite = [r["cd"] for r in rows if isinstance(r.get("cd"), float) and math.isfinite(r["cd"])]
     best = min(finite) if finite else None
     lines = [f"**{title}**", "", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     for r in rows:
-        cells = [_cell(r.get(c, "")) for c in columns]
+        cells = [_cell(r.get(c, ""), r.get(f"{c}_std")) for c in columns]
         if best is not None and r.get("cd") == best:
             cells[columns.index("cd")] = f"**{cells[columns.index('cd')]}**"
         lines.append("| " + " | ".join(cells) + " |")
@@ -151,7 +183,8 @@ def _numeric(values: list[str]) -> list[float] | None:
 
 
 def comparison_plot(rows: list[dict], keys: list[str], out: Path, metric: str = "cd") -> Path | None:
-    """``metric`` against each swept key (one panel a key; other keys' values as separate lines)."""
+    """``metric`` against each swept key (one panel a key; other keys' values as separate lines;
+    error bars where rows carry ``<metric>_std``, seed means)."""
     rows = [r for r in rows if isinstance(r.get(metric), float)]
     if not rows or not keys:
         return None
@@ -171,12 +204,15 @@ def comparison_plot(rows: list[dict], keys: list[str], out: Path, metric: str = 
             xs = [r[key] for r in group]
             numeric = _numeric(xs)
             order = sorted(range(len(group)), key=lambda i: numeric[i] if numeric else xs[i])
-            ax.plot([numeric[i] if numeric else xs[i] for i in order], [group[i][metric] for i in order], "o-",
-                    label=label or None)
+            ax.errorbar([numeric[i] if numeric else xs[i] for i in order], [group[i][metric] for i in order],
+                        yerr=[group[i].get(f"{metric}_std", 0.0) for i in order], fmt="o-", capsize=3,
+                        label=label or None)
         if (numeric := _numeric([r[key] for r in rows])) and min(numeric) > 0 and max(numeric) / min(numeric) > 20:
             ax.set_xscale("log")
         ax.set_xlabel(key)
         ax.set_ylabel(f"{metric} (lower is better)" if metric != "iou" else metric)
+        if any(f"{metric}_std" in r for r in rows):
+            ax.set_title("mean over benchmark seeds; bars: sample standard deviation", fontsize=8)
         if len(groups) > 1:
             ax.legend(fontsize=7)
     fig.tight_layout()

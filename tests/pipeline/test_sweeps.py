@@ -3,9 +3,10 @@ from __future__ import annotations
 
 from types import SimpleNamespace
 
+import pytest
 from omegaconf import OmegaConf
 
-from pipeline.sweeps import (comparison_plot, comparison_rows, job_name, param_key, rows_markdown, swept_keys,
+from pipeline.sweeps import (comparison_plot, comparison_rows, job_name, param_key, rows_markdown, seed_means, swept_keys,
                              sweep_description, sweep_jobs, sweep_name)
 
 
@@ -72,3 +73,26 @@ def test_the_comparison_has_a_row_per_child_the_best_cd_in_bold_and_a_plot(tmp_p
     md = rows_markdown(rows, "t")
     assert "**4.5**" in md and md.count("\n| lambda_g=") == 2
     assert comparison_plot(rows, ["guidance.lambda_g"], tmp_path / "cd.png").is_file()
+
+
+def _seeded(lam: str, seed: str, cd: float, status: str = "FINISHED"):
+    return SimpleNamespace(info=SimpleNamespace(run_name=f"lambda_g={lam}, seed={seed}", status=status),
+                           data=SimpleNamespace(params={param_key("guidance.lambda_g"): lam, param_key("seed"): seed},
+                                                metrics={"cd": cd}))
+
+
+def test_a_sweep_over_seeds_is_compared_by_setting_mean_and_spread_over_its_seeds(tmp_path):
+    """Benchmark seeds are noise, not settings: the per-run table bolds the luckiest seed, so a
+    seed sweep also gets one row per setting, the mean over its finished seeds and their spread."""
+    keys = ["guidance.lambda_g", "seed"]
+    children = [_seeded("64", "0", 9.0), _seeded("64", "1", 5.0), _seeded("2048", "0", 6.0), _seeded("2048", "1", 7.0),
+                _seeded("2048", "2", 1.0, status="FAILED")]
+    means = seed_means(comparison_rows(children, keys), keys)
+    assert [(m["setting"], m["seeds"], m["cd"]) for m in means] == [("guidance.lambda_g=64", 2, 7.0),
+                                                                  ("guidance.lambda_g=2048", 2, 6.5)]
+    assert means[0]["cd_std"] == pytest.approx(2 ** 1.5) and means[1]["cd_std"] == pytest.approx(0.5 ** 0.5)
+    md = rows_markdown(means, "t")
+    assert "| **6.5 ± 0.71** |" in md and "| 7 ± 2.8 |" in md and "cd_std" not in md
+    assert md.splitlines()[2] == "| setting | guidance.lambda_g | seeds | cd |", "the seed is no column of a setting's row"
+    assert comparison_plot(means, ["guidance.lambda_g"], tmp_path / "cd.png").is_file()
+    assert seed_means(comparison_rows([_seeded("64", "0", 9.0)], keys), keys)[0].get("cd_std") is None
