@@ -3,8 +3,10 @@ measured against reference rows that bound them.
 
 Prints and writes outputs/quality/quality.{json,md} and a copy named after the dataset and
 level, quality_<dataset>_<level>.{json,md} (then _base<b> and _seed<s> where the object stream
-``dataset.base_seed`` or the benchmark ``seed`` is not 0), and prior_sheet.png, for the
-configured dataset, observability level and method (any override applies):
+``dataset.base_seed`` or the benchmark ``seed`` is not 0, and the run's other overrides, so the
+rows of a sweep, ``guidance.lambda_g=512,2048 -m``, each keep theirs), and prior_sheet.png, for
+the configured dataset, observability level and method (any override applies; ``overrides`` in
+the JSON lists them):
 
 - ceiling: the ground truth's occupancy encoded and decoded by the backbone's VAE (what its
   decoder can represent at best); ``vae_iou`` is its IoU;
@@ -31,6 +33,8 @@ configured dataset, observability level and method (any override applies):
 """
 from __future__ import annotations
 
+import hashlib
+import re
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -177,7 +181,8 @@ def to_markdown(r: dict) -> str:
     head = (f"{r['objects']} objects of {r['dataset']} (base_seed {r['base_seed']}), {r['observability']} observability, "
             f"method {r['method']}, likelihood {r['likelihood']}, {r['sampler_steps']} steps"
             + (f", ensembles of {r['sampler_ensemble']} samples (prior and {r['method']} alike)"
-               if r.get("sampler_ensemble", 1) > 1 else "") + "\n\n")
+               if r.get("sampler_ensemble", 1) > 1 else "")
+            + (f"; overrides: {' '.join(r['overrides'])}" if r.get("overrides") else "") + "\n\n")
     rows = [("latent ceiling (GT encoded and decoded)", r["ceiling_cd"], r["ceiling_iou"]),
             ("observed points voxelised", r["observed_cd"], r["observed_iou"]),
             ("prior", r["prior_cd"], r["prior_iou"]), (f"{r['method']}", r["ours_cd"], r["ours_iou"])]
@@ -216,16 +221,47 @@ def _uncertainty_text(terms: dict[str, float]) -> str:
     return f"{terms['share']:.3f} / {terms['errors_flagged']:.3f} / {terms['uncertain_wrong']:.3f}"
 
 
-def named_stem(cfg: DictConfig) -> str:
+UNRECORDED_ROOTS = ("paths", "tracking", "hydra", "threads")
+"""Override roots that cannot change a result (where files go, tracking, thread count)."""
+
+NAMED_KEYS = ("dataset", "observability", "seed", "dataset.base_seed", "sampler", "sampler.ensemble")
+"""Overrides the kept copy's name already spells out (or, ``sampler``, through the ensemble size)."""
+
+MAX_SUFFIX = 100
+"""Longer override suffixes (a dataset path) are replaced by a digest of them."""
+
+
+def recorded_overrides(overrides: list[str]) -> list[str]:
+    """The command-line overrides that can change a result, sorted: all but paths, tracking,
+    Hydra's own and the thread count."""
+    return sorted(o for o in overrides if o.lstrip("+~").split("=", 1)[0].split(".")[0] not in UNRECORDED_ROOTS)
+
+
+def named_stem(cfg: DictConfig, overrides: list[str] = ()) -> str:
     """The kept copy's name: dataset and level, then the object stream and the benchmark seed
-    where they are not 0 and the ensemble's size where it is above 1, so validation runs, other
-    seeds and ensembles never overwrite the evaluation's."""
+    where they are not 0, the ensemble's size where it is above 1, then every other override that
+    can change a result (``__guidance.lambda_g=512``; a digest where they are long), so validation
+    runs, other seeds, ensembles and other settings never overwrite the evaluation's or each other."""
     stem = f"quality_{cfg.dataset.name}_{cfg.observability.name}"
     base_seed = OmegaConf.select(cfg, "dataset.base_seed", default=0)
     if base_seed:
         stem += f"_base{base_seed}"
     stem += f"_seed{cfg.seed}" if cfg.seed else ""
-    return stem + (f"_ensemble{cfg.sampler.ensemble}" if cfg.sampler.ensemble > 1 else "")
+    stem += f"_ensemble{cfg.sampler.ensemble}" if cfg.sampler.ensemble > 1 else ""
+    rest = [o for o in recorded_overrides(list(overrides)) if o.lstrip("+~").split("=", 1)[0] not in NAMED_KEYS]
+    if not rest:
+        return stem
+    suffix = "__".join(re.sub(r"[^A-Za-z0-9._=,+-]", "-", o) for o in rest)
+    if len(suffix) > MAX_SUFFIX:
+        suffix = "settings-" + hashlib.sha256("\n".join(rest).encode()).hexdigest()[:12]
+    return f"{stem}__{suffix}"
+
+
+def task_overrides() -> list[str]:
+    """This run's command-line overrides (none outside a Hydra run)."""
+    from hydra.core.hydra_config import HydraConfig
+
+    return list(HydraConfig.get().overrides.task) if HydraConfig.initialized() else []
 
 
 @hydra.main(config_path="../conf", config_name="config", version_base="1.3")
@@ -237,15 +273,17 @@ def main(cfg: DictConfig) -> None:
         experiment = Experiment(cfg)
     outcome = experiment.run()
     result = summarise(cfg, outcome, reference_rows(experiment), shuffled_cd(experiment))
+    result["overrides"] = recorded_overrides(task_overrides())
     out = Path(cfg.paths.outputs) / "quality"
     md = to_markdown(result)
-    for stem in ("quality", named_stem(cfg)):
+    kept = named_stem(cfg, task_overrides())
+    for stem in ("quality", kept):
         write_report(out, stem, result, md)
     run = experiment.executor.runs[experiment.graph.results[BASELINE_PREFIX]]
     labels = [f"{o.object_id}   CD {row['cd']:.2f}" for o, row in zip(experiment.objects, outcome.prior_rows)]
     labelled_grid([e / "novel_views.png" for e in run.entries], labels, out / "prior_sheet")
     print(md)
-    print(f"written to {out}")
+    print(f"written to {out}: quality.{{json,md}} and {kept}.{{json,md}}")
 
 
 if __name__ == "__main__":

@@ -41,7 +41,9 @@ def test_quality_writes_every_reference_row(quality_store):
     assert 0.0 <= result["gt_violation_rate"] <= 1.0
     assert result["ours_over_ceiling_cd"] == pytest.approx(result["ours_cd"] / result["ceiling_cd"])
     assert result["sampler_ensemble"] == 2
-    assert (store / "quality" / f"quality_{result['dataset']}_high_ensemble2.md").is_file()
+    assert (store / "quality" / f"quality_{result['dataset']}_high_ensemble2__debug=default.md").is_file(), \
+        "a debug run never overwrites the evaluation's copy"
+    assert result["overrides"] == ["debug=default", "observability=high", "sampler.ensemble=2"]
     assert (store / "quality" / "prior_sheet.png").is_file()
 
 
@@ -109,3 +111,22 @@ def test_copies_of_validation_runs_and_other_seeds_keep_their_own_names():
     assert named_stem(compose_config(["observability=low", "dataset.base_seed=1"])) == "quality_synthetic30_low_base1"
     assert named_stem(compose_config(["seed=2"])) == "quality_synthetic30_high_seed2"
     assert named_stem(compose_config(["seed=2", "sampler=ensemble"])) == "quality_synthetic30_high_seed2_ensemble4"
+
+
+def test_copies_of_other_settings_keep_their_own_names():
+    """`python -m pipeline.quality guidance.lambda_g=512,2048 -m` kept one file, the last job's:
+    every override that can change a result now names the copy (sorted, so their order does not
+    matter); paths, tracking and threads do not, and a long suffix becomes a digest."""
+    from pipeline.quality import named_stem, recorded_overrides
+
+    cfg = compose_config()
+    assert named_stem(cfg, ["paths.outputs=/x", "tracking.enabled=false", "threads=1"]) == "quality_synthetic30_high"
+    lam = named_stem(cfg, ["guidance.lambda_g=512", "observability=high", "paths.outputs=/x"])
+    assert lam == "quality_synthetic30_high__guidance.lambda_g=512" != named_stem(cfg, ["guidance.lambda_g=2048"])
+    both = ["guidance.lambda_g=512", "+guidance.likelihoods.mine={a: 1}"]
+    assert named_stem(cfg, both) == named_stem(cfg, both[::-1]) == \
+        "quality_synthetic30_high__+guidance.likelihoods.mine=-a--1-__guidance.lambda_g=512"
+    folder = named_stem(cfg, [f"dataset.root=/data/{'deep/' * 30}meshes"])
+    assert folder.startswith("quality_synthetic30_high__settings-") and len(folder) < 70
+    assert folder != named_stem(cfg, [f"dataset.root=/data/{'deep/' * 31}meshes"])
+    assert recorded_overrides(["seed=1", "paths.outputs=/x", "guidance.lambda_g=4"]) == ["guidance.lambda_g=4", "seed=1"]
