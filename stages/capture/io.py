@@ -3,7 +3,7 @@
 The folder format::
 
     my_capture/
-      rgb.png        8-bit RGB or RGBA photo
+      rgb.png        8-bit RGB or RGBA photo (or rgb.jpg / rgb.jpeg: RGB, no alpha)
       depth.npy      float32 H x W z-depth in metres (0 or NaN: no reading)
                      or depth.png: uint16, metres = value * depth_scale
       mask.png       optional: 8-bit, non-zero on the object
@@ -43,6 +43,8 @@ from scipy.spatial import cKDTree
 from stages.rendering.cameras import Camera, backproject, check_intrinsics, check_principal_point
 
 RGB_FILE = "rgb.png"
+RGB_FILES = (RGB_FILE, "rgb.jpg", "rgb.jpeg")
+"""The photo's accepted names (a camera's own JPEG needs no conversion); exactly one is present."""
 DEPTH_NPY = "depth.npy"
 DEPTH_PNG = "depth.png"
 MASK_FILE = "mask.png"
@@ -190,11 +192,12 @@ def read_capture(folder: str | Path, find_object: bool = True, rule: ObjectRule 
     depth_path = _required_files(folder)
     notes: list[str] = []
     camera = _read_camera_json(folder / CAMERA_FILE, depth_path, notes)
-    rgb, alpha = _read_rgb(folder / RGB_FILE, notes)
+    rgb_path = photo_file(folder)
+    rgb, alpha = _read_rgb(rgb_path, notes)
     depth, dropped = _read_depth(depth_path, camera.get("depth_scale"))
     mask_path = folder / MASK_FILE
     mask = _read_mask(mask_path) if mask_path.is_file() else None
-    _check_sizes(folder, rgb, depth, depth_path.name, mask)
+    _check_sizes(folder, {rgb_path.name: rgb.shape[:2], depth_path.name: depth.shape}, mask)
     K = camera["K"]
     _check_principal_point(folder / CAMERA_FILE, K, rgb.shape[1], rgb.shape[0])
     _check_depth_units(depth_path, depth, camera.get("depth_scale"))
@@ -241,15 +244,29 @@ def _required_files(folder: Path) -> Path:
     """Check the folder and its required files exist; return the one depth file."""
     if not folder.is_dir():
         raise MissingCaptureFile(folder, "capture folder not found")
-    for name in (RGB_FILE, CAMERA_FILE):
-        if not (folder / name).is_file():
-            raise MissingCaptureFile(folder / name, "missing (a capture needs rgb.png, depth.npy or depth.png, camera.json)")
+    photo_file(folder)
+    if not (folder / CAMERA_FILE).is_file():
+        raise MissingCaptureFile(folder / CAMERA_FILE, f"missing (a capture needs {CAPTURE_FILES})")
     npy, png = folder / DEPTH_NPY, folder / DEPTH_PNG
     if npy.is_file() and png.is_file():
         raise CaptureError(folder, f"both {DEPTH_NPY} and {DEPTH_PNG} present: ambiguous, keep one")
     if not npy.is_file() and not png.is_file():
         raise MissingCaptureFile(npy, f"missing (nor is there a {DEPTH_PNG})")
     return npy if npy.is_file() else png
+
+
+CAPTURE_FILES = "rgb.png (or rgb.jpg), depth.npy or depth.png, camera.json"
+"""What one view's folder must hold, for messages."""
+
+
+def photo_file(folder: Path) -> Path:
+    """The capture's photo: the one of RGB_FILES the folder holds (none or two raise)."""
+    present = [folder / name for name in RGB_FILES if (folder / name).is_file()]
+    if not present:
+        raise MissingCaptureFile(folder / RGB_FILE, f"missing (a capture needs {CAPTURE_FILES})")
+    if len(present) > 1:
+        raise CaptureError(folder, f"both {' and '.join(p.name for p in present)} present: ambiguous, keep one")
+    return present[0]
 
 
 def _read_json(path: Path) -> dict:
@@ -375,10 +392,10 @@ def _read_rgb(path: Path, notes: list[str]) -> tuple[np.ndarray, np.ndarray | No
     if img.mode == "P":
         img = img.convert("RGBA" if "transparency" in img.info else "RGB")
     if img.mode in ("L", "LA"):
-        notes.append(f"{RGB_FILE}: grey-level photo converted to RGB")
+        notes.append(f"{path.name}: grey-level photo converted to RGB")
         img = img.convert("RGBA" if img.mode == "LA" else "RGB")
     if img.mode not in ("RGB", "RGBA"):
-        raise CaptureError(path, f"must be an 8-bit RGB or RGBA PNG, got mode {img.mode}")
+        raise CaptureError(path, f"must be an 8-bit RGB or RGBA image, got mode {img.mode}")
     array = np.asarray(img)
     alpha = array[..., 3] if img.mode == "RGBA" else None
     if alpha is not None and np.all(alpha == 255):
@@ -440,9 +457,9 @@ def _read_depth_png(path: Path) -> np.ndarray:
     return np.asarray(img).astype(np.float64)
 
 
-def _check_sizes(folder: Path, rgb: np.ndarray, depth: np.ndarray, depth_name: str, mask: np.ndarray | None) -> None:
-    """rgb, depth and mask have one size; otherwise name all of them."""
-    sizes = {RGB_FILE: rgb.shape[:2], depth_name: depth.shape}
+def _check_sizes(folder: Path, sizes: dict[str, tuple[int, int]], mask: np.ndarray | None) -> None:
+    """The photo, the depth (``sizes``: (H, W) by file name) and the mask have one size;
+    otherwise name all of them."""
     if mask is not None:
         sizes[MASK_FILE] = mask.shape
     if len(set(sizes.values())) > 1:

@@ -25,13 +25,13 @@ from pathlib import Path
 import numpy as np
 
 from stages.capture.frame import ObjectFrame
-from stages.capture.io import (CAMERA_FILE, DEPTH_NPY, DEPTH_PNG, MASK_FILE, RGB_FILE, Capture, CaptureError,
-                               MissingCaptureFile, ObjectRule, capture_points, read_capture)
+from stages.capture.io import (CAMERA_FILE, CAPTURE_FILES, DEPTH_NPY, DEPTH_PNG, MASK_FILE, RGB_FILES, Capture,
+                               CaptureError, MissingCaptureFile, ObjectRule, capture_points, read_capture)
 from stages.metrics.alignment import transform_points
 from stages.rendering.cameras import angle_between_deg
 
 VIEWS_DIR = "views"
-VIEW_FILES = (RGB_FILE, DEPTH_NPY, DEPTH_PNG, MASK_FILE, CAMERA_FILE)
+VIEW_FILES = (*RGB_FILES, DEPTH_NPY, DEPTH_PNG, MASK_FILE, CAMERA_FILE)
 UP_AGREEMENT_DEG = 5.0
 """Views giving gravity up may disagree by at most this angle (once rotated into one frame)."""
 
@@ -143,7 +143,7 @@ def _view_folders(views: Path) -> list[Path]:
     """The non-hidden sub-folders of `views/`, in name order (at least one)."""
     folders = sorted(p for p in views.iterdir() if p.is_dir() and not p.name.startswith("."))
     if not folders:
-        raise MissingCaptureFile(views, "holds no view folder (each: rgb.png, depth.npy or depth.png, camera.json)")
+        raise MissingCaptureFile(views, f"holds no view folder (each: {CAPTURE_FILES})")
     return folders
 
 

@@ -100,6 +100,48 @@ def test_bad_input_is_refused_naming_the_file(tmp_path, case, damage, file, word
     assert words in str(info.value)
 
 
+def _as_jpeg(folder: Path, name: str = "rgb.jpg") -> None:
+    Image.open(folder / "rgb.png").convert("RGB").save(folder / name, quality=95)
+    (folder / "rgb.png").unlink()
+
+
+def test_a_jpeg_photo_reads_as_the_png_would(tmp_path):
+    """A camera's own rgb.jpg (or .jpeg) was refused as 'rgb.png: missing'; it is read like the
+    PNG (the same mask, depth and camera; the pixels up to JPEG's loss). Two photos are ambiguous."""
+    rows, cols = np.indices((H, W))
+    rgb = np.stack([rows * 5, cols * 4, np.full((H, W), 90)], axis=-1).astype(np.uint8)
+    png = read_capture(write_capture(tmp_path / "png", rgb=rgb))
+    for name in ("rgb.jpg", "rgb.jpeg"):
+        folder = write_capture(tmp_path / name, rgb=rgb)
+        _as_jpeg(folder, name)
+        jpeg = read_capture(folder)
+        np.testing.assert_array_equal(jpeg.depth, png.depth)
+        np.testing.assert_array_equal(jpeg.mask, png.mask)
+        assert jpeg.rgb.shape == png.rgb.shape and np.abs(jpeg.rgb.astype(int) - rgb).mean() < 4
+    folder = write_capture(tmp_path / "both")
+    Image.open(folder / "rgb.png").convert("RGB").save(folder / "rgb.jpg")
+    with pytest.raises(CaptureError, match="both rgb.png and rgb.jpg present: ambiguous"):
+        read_capture(folder)
+    (folder / "rgb.png").unlink()
+    (folder / "rgb.jpg").unlink()
+    with pytest.raises(MissingCaptureFile, match=r"rgb\.png: missing \(a capture needs rgb\.png \(or rgb\.jpg\)"):
+        read_capture(folder)
+    sizes = write_capture(tmp_path / "sizes", depth=np.full((H, W + 2), 0.6))
+    _as_jpeg(sizes)
+    with pytest.raises(CaptureError, match="rgb.jpg is 48x40, depth.npy is 50x40"):
+        read_capture(sizes)
+
+
+def test_a_folder_holding_only_a_jpeg_photo_is_a_capture_of_a_dataset(tmp_path):
+    from stages.datasets.captures import capture_fingerprint, capture_folders
+
+    _as_jpeg(write_capture(tmp_path / "root" / "mug"))
+    assert capture_folders(tmp_path / "root") == [tmp_path / "root" / "mug"]
+    before = capture_fingerprint(tmp_path / "root" / "mug")
+    Image.fromarray(np.zeros((H, W, 3), np.uint8)).save(tmp_path / "root" / "mug" / "rgb.jpg")
+    assert capture_fingerprint(tmp_path / "root" / "mug") != before, "the photo's bytes enter the fingerprint"
+
+
 def test_missing_files_are_file_not_found_errors(tmp_path):
     folder = write_capture(tmp_path / "cap")
     (folder / "depth.npy").unlink()
