@@ -1,6 +1,6 @@
 """RGB-D captures as a dataset (`dataset=captures dataset.root=DIR`): one object per capture folder.
 
-`root` is one capture folder (it holds a capture file: rgb.png, depth.npy, depth.png, mask.png or
+`root` is one capture folder (it holds a capture file: rgb.png or rgb.jpg, depth.npy, depth.png, mask.png or
 camera.json, or a `views/` folder of views) or a folder whose non-hidden sub-folders holding one
 are the captures, in name order (the format: stages.capture.io, stages.capture.multiview). Every
 capture is read and validated before any work (CaptureError naming the file). An object's id is
