@@ -99,7 +99,8 @@ def load_user_observation(path: str | Path, to_canonical: np.ndarray | None = No
 
     ``.npz`` with ``points`` (N,3) and either ``origins`` (N,3) or ``origin`` (3,); or a
     ``.json`` listing views {"depth": "<file.npy>", "K": 3x3, "cam_to_world": 4x4} (OpenCV
-    camera axes, metric z-depth, 0 = no hit), paths relative to the JSON file. Rays with
+    camera axes, metric z-depth, 0 = no hit), paths relative to the JSON file; a 16-bit
+    ``.png`` depth (a sensor's raw units) needs the view's ``"depth_scale"`` (depth = value x scale). Rays with
     non-finite coordinates are dropped and counted (``dropped_nonfinite``); a file without
     any point inside the canonical cube [-0.5, 0.5]^3 raises, naming the file. Memory is
     linear in N (float64 points and origins, about 50 B a point with one shared origin);
@@ -161,7 +162,8 @@ MAX_INVALID_DEPTH_FRACTION = 0.5
 """A depth view with more than this fraction of negative or non-finite pixels is refused."""
 
 
-VIEW_FORMAT = '{"views": [{"depth": "<file.npy>", "K": 3x3, "cam_to_world": 4x4}, ...]}'
+VIEW_FORMAT = ('{"views": [{"depth": "<file.npy>" (or a 16-bit "<file.png>" with "depth_scale"), "K": 3x3, '
+               '"cam_to_world": 4x4}, ...]}')
 """The shape of a depth-view observation file (README, 'Your own data')."""
 
 
@@ -172,7 +174,7 @@ def _read_observation(path: Path) -> RaySet:
         raise ValueError("expected a .npz point file or a .json list of depth views")
     depths, cams, invalid = [], [], 0
     for k, view in enumerate(_view_entries(path)):
-        depth, bad = _depth_view(path.parent / view["depth"], k)
+        depth, bad = _depth_view(path.parent / view["depth"], k, _depth_scale(view, k))
         cams.append(_view_camera(view, depth.shape, k))
         depths.append(depth)
         invalid += bad
@@ -221,7 +223,7 @@ def _view_entries(path: Path) -> list[dict]:
         if missing:
             raise ValueError(f"view {k} lacks {missing}: {VIEW_FORMAT}")
         if not isinstance(view["depth"], str):
-            raise ValueError(f'view {k}: "depth" must be the name of a .npy file, got {view["depth"]!r}')
+            raise ValueError(f'view {k}: "depth" must be the name of a .npy or 16-bit .png file, got {view["depth"]!r}')
     return views
 
 
@@ -236,11 +238,33 @@ def _view_camera(view: dict, shape: tuple[int, int], index: int) -> Camera:
     return camera
 
 
-def _depth_view(path: Path, index: int) -> tuple[np.ndarray, int]:
-    """One view's z-depth with negative and non-finite pixels set to 0 (no reading), and their count;
-    a view that is mostly invalid is refused."""
+def _depth_scale(view: dict, index: int) -> float | None:
+    """A view's ``depth_scale`` (the frame's units per raw PNG value): required for a .png depth,
+    refused for a .npy one (which holds the units themselves)."""
+    png = Path(view["depth"]).suffix.lower() == ".png"
+    if "depth_scale" not in view:
+        if png:
+            raise ValueError(f'view {index}: the 16-bit PNG depth {view["depth"]} needs "depth_scale" (depth = value x '
+                             "depth_scale in the file's frame units; 0.001 for millimetres to metres)")
+        return None
+    scale = view["depth_scale"]
+    if not png:
+        raise ValueError(f'view {index}: "depth_scale" applies only to a .png depth; {view["depth"]} holds the depth '
+                         "itself")
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not np.isfinite(scale) or scale <= 0:
+        raise ValueError(f'view {index}: "depth_scale" must be a positive number, got {scale!r}')
+    return float(scale)
+
+
+def _depth_view(path: Path, index: int, scale: float | None = None) -> tuple[np.ndarray, int]:
+    """One view's z-depth (a .npy array, or a 16-bit .png times ``scale``) with negative and
+    non-finite pixels set to 0 (no reading), and their count; a view that is mostly invalid is refused."""
     if not path.is_file():
         raise FileNotFoundError(f"view {index}: depth file {path} not found")
+    if scale is not None:
+        from stages.capture.io import read_depth_png
+
+        return read_depth_png(path) * scale, 0
     try:
         depth = np.load(path)
     except (ValueError, OSError) as err:

@@ -393,3 +393,36 @@ def test_the_measuring_entry_points_refuse_bad_input_in_one_line(entry, override
     assert done.returncode == 2, done.stderr[-2000:]
     assert done.stderr.strip().splitlines()[-1].startswith(f"error: {key}=") and "Traceback" not in done.stderr
     assert not (tmp_path / "cache").exists() and not (tmp_path / "capture_bench").exists()
+
+
+def test_a_depth_view_may_be_a_16_bit_png_with_its_scale(tmp_path):
+    """Scanning datasets ship depth as 16-bit PNGs in millimetres; such a view (with its
+    "depth_scale") gives the rays its metric .npy gives, and a scale that is missing, misplaced or
+    not a positive number is refused naming the view."""
+    from PIL import Image
+
+    from stages.observations import load_user_observation
+
+    millimetres = np.where(np.random.default_rng(0).random((32, 32)) < 0.2, 0, 1500).astype(np.uint16)
+    np.save(tmp_path / "d.npy", millimetres / 1000.0)
+    Image.fromarray(millimetres).save(tmp_path / "d.png")
+    pose = np.eye(4)
+    pose[:3, 3] = [0, 0, -1.5]
+    view = {"K": [[30, 0, 16], [0, 30, 16], [0, 0, 1]], "cam_to_world": pose.tolist()}
+
+    def rays(name: str, **extra):
+        (tmp_path / f"{name}.json").write_text(json.dumps({"views": [view | extra]}))
+        return load_user_observation(tmp_path / f"{name}.json")
+
+    metric, png = rays("npy", depth="d.npy"), rays("png", depth="d.png", depth_scale=0.001)
+    assert len(png) == int((millimetres > 0).sum())
+    np.testing.assert_allclose(png.points, metric.points, atol=1e-12)
+    for name, extra, match in [("unscaled", {"depth": "d.png"}, r'view 0: the 16-bit PNG depth d\.png needs "depth_scale"'),
+                               ("misplaced", {"depth": "d.npy", "depth_scale": 0.001}, "applies only to a .png depth"),
+                               ("negative", {"depth": "d.png", "depth_scale": -1}, "must be a positive number"),
+                               ("text", {"depth": "d.png", "depth_scale": "mm"}, "must be a positive number")]:
+        with pytest.raises(ValueError, match=match):
+            rays(name, **extra)
+    Image.fromarray((millimetres // 10).astype(np.uint8)).save(tmp_path / "d8.png")
+    with pytest.raises(ValueError, match="must be a 16-bit single-channel PNG"):
+        rays("eight_bit", depth="d8.png", depth_scale=0.01)

@@ -423,7 +423,7 @@ def _read_mask(path: Path) -> np.ndarray:
 
 def _read_depth(path: Path, depth_scale: float | None) -> tuple[np.ndarray, tuple[int, int]]:
     """Depth in metres with NaN/inf and negative pixels set to 0, and those two counts."""
-    raw = _read_depth_npy(path) if path.name == DEPTH_NPY else _read_depth_png(path) * depth_scale
+    raw = _read_depth_npy(path) if path.name == DEPTH_NPY else read_depth_png(path) * depth_scale
     depth = raw.astype(np.float64)
     nonfinite = ~np.isfinite(depth)
     depth[nonfinite] = 0.0
@@ -449,8 +449,8 @@ def _read_depth_npy(path: Path) -> np.ndarray:
     return array
 
 
-def _read_depth_png(path: Path) -> np.ndarray:
-    """The raw units of a 16-bit single-channel depth.png."""
+def read_depth_png(path: Path) -> np.ndarray:
+    """The raw units of a 16-bit single-channel depth PNG (a sensor's millimetres, say), as float64."""
     img = _open_image(path)
     if img.mode not in ("I;16", "I;16B", "I;16L", "I"):
         raise CaptureError(path, f"must be a 16-bit single-channel PNG, got mode {img.mode}")
