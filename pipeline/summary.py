@@ -105,6 +105,7 @@ def observation_line(counts: dict[str, dict]) -> str:
     if not counts:
         return ""
     t = observation_totals(counts)
+
     def dropped(item: tuple[str, dict]) -> int:
         return item[1].get("dropped_nonfinite", 0) + item[1].get("dropped_invalid_depth", 0)
 
@@ -113,6 +114,8 @@ def observation_line(counts: dict[str, dict]) -> str:
     line = (f"observation files: {int(t['observations.rays'])} rays kept; dropped {int(t['observations.dropped_nonfinite'])} "
             f"non-finite points and {int(t['observations.dropped_invalid_depth'])} negative or non-finite depth pixels "
             f"({where}per file: observations.csv)")
+    if outside := int(t.get("observations.dropped_outside_mask", 0)):
+        line += f"; {outside} depth readings outside their views' masks left out"
     among = int(t.get("observations.origins_among_points", 0))
     if among:
         line += (f"; {among} rays start inside the bounding box of their object's points and claim its inside free "

@@ -27,12 +27,15 @@ class RaySet:
     background_dirs: np.ndarray | None = None
     dropped_invalid_depth: int = 0
     origins_among_points: int = 0
+    dropped_outside_mask: int = 0
 
     def counts(self) -> dict[str, int]:
-        """How many rays were kept, how many inputs were dropped, by reason, and how many rays start
-        among the object's own points (`origins_among_points`)."""
+        """How many rays were kept, how many inputs were dropped, by reason (a depth view's readings
+        outside its mask: `dropped_outside_mask`), and how many rays start among the object's own
+        points (`origins_among_points`)."""
         return {"rays": len(self), "dropped_nonfinite": self.dropped_nonfinite,
-                "dropped_invalid_depth": self.dropped_invalid_depth, "origins_among_points": self.origins_among_points}
+                "dropped_invalid_depth": self.dropped_invalid_depth, "dropped_outside_mask": self.dropped_outside_mask,
+                "origins_among_points": self.origins_among_points}
 
     def __post_init__(self) -> None:
         if self.origins.shape != self.points.shape or self.points.ndim != 2 or self.points.shape[1] != 3:
@@ -100,7 +103,9 @@ def load_user_observation(path: str | Path, to_canonical: np.ndarray | None = No
     ``.npz`` with ``points`` (N,3) and either ``origins`` (N,3) or ``origin`` (3,); or a
     ``.json`` listing views {"depth": "<file.npy>", "K": 3x3, "cam_to_world": 4x4} (OpenCV
     camera axes, metric z-depth, 0 = no hit), paths relative to the JSON file; a 16-bit
-    ``.png`` depth (a sensor's raw units) needs the view's ``"depth_scale"`` (depth = value x scale). Rays with
+    ``.png`` depth (a sensor's raw units) needs the view's ``"depth_scale"`` (depth = value x scale),
+    and a view's optional ``"mask"`` (an image, non-zero on the object) drops the readings of
+    everything else (a table, other objects; ``dropped_outside_mask``). Rays with
     non-finite coordinates are dropped and counted (``dropped_nonfinite``); a file without
     any point inside the canonical cube [-0.5, 0.5]^3 raises, naming the file. Memory is
     linear in N (float64 points and origins, about 50 B a point with one shared origin);
@@ -163,7 +168,7 @@ MAX_INVALID_DEPTH_FRACTION = 0.5
 
 
 VIEW_FORMAT = ('{"views": [{"depth": "<file.npy>" (or a 16-bit "<file.png>" with "depth_scale"), "K": 3x3, '
-               '"cam_to_world": 4x4}, ...]}')
+               '"cam_to_world": 4x4, optional "mask": "<file.png>"}, ...]}')
 """The shape of a depth-view observation file (README, 'Your own data')."""
 
 
@@ -172,17 +177,34 @@ def _read_observation(path: Path) -> RaySet:
         return _read_points(path)
     if path.suffix != ".json":
         raise ValueError("expected a .npz point file or a .json list of depth views")
-    depths, cams, invalid = [], [], 0
+    depths, cams, invalid, outside = [], [], 0, 0
     for k, view in enumerate(_view_entries(path)):
         depth, bad = _depth_view(path.parent / view["depth"], k, _depth_scale(view, k))
+        depth, masked = _masked(depth, view, path.parent, k)
         cams.append(_view_camera(view, depth.shape, k))
         depths.append(depth)
         invalid += bad
+        outside += masked
     if not any((d > 0).any() for d in depths):
-        raise ValueError(f"none of its {len(depths)} depth views has a reading (every pixel is 0 or invalid)")
+        raise ValueError(f"none of its {len(depths)} depth views has a reading (every pixel is 0 or invalid, or "
+                         "outside its mask)")
     rays = from_views(depths, cams, list(range(len(cams))))
-    rays.dropped_invalid_depth = invalid
+    rays.dropped_invalid_depth, rays.dropped_outside_mask = invalid, outside
     return rays
+
+
+def _masked(depth: np.ndarray, view: dict, folder: Path, index: int) -> tuple[np.ndarray, int]:
+    """The view's depth with the readings outside its ``"mask"`` (when it has one) set to 0, and
+    how many readings that dropped."""
+    if "mask" not in view:
+        return depth, 0
+    from stages.capture.io import read_mask
+
+    mask = read_mask(folder / view["mask"])
+    if mask.shape != depth.shape:
+        raise ValueError(f"view {index}: mask {view['mask']} is {mask.shape[1]}x{mask.shape[0]}, its depth "
+                         f"{depth.shape[1]}x{depth.shape[0]} (width x height): they must match")
+    return np.where(mask, depth, 0.0), int(((depth > 0) & ~mask).sum())
 
 
 def _read_points(path: Path) -> RaySet:
@@ -224,6 +246,8 @@ def _view_entries(path: Path) -> list[dict]:
             raise ValueError(f"view {k} lacks {missing}: {VIEW_FORMAT}")
         if not isinstance(view["depth"], str):
             raise ValueError(f'view {k}: "depth" must be the name of a .npy or 16-bit .png file, got {view["depth"]!r}')
+        if not isinstance(view.get("mask", ""), str):
+            raise ValueError(f'view {k}: "mask" must be the name of an image file, got {view["mask"]!r}')
     return views
 
 
@@ -306,22 +330,25 @@ def files_digest(paths: list[Path]) -> str:
         digest.update(path.name.encode())
         digest.update(path.read_bytes())
         if path.suffix == ".json":
-            for depth in _depth_files(path):
-                digest.update(depth.read_bytes())
+            for named in _view_files(path):
+                digest.update(named.read_bytes())
     return digest.hexdigest()
 
 
-def _depth_files(path: Path) -> list[Path]:
-    """The depth maps a depth-view file names, the file's structure checked and each map present."""
+def _view_files(path: Path) -> list[Path]:
+    """The depth maps and masks a depth-view file names, the file's structure checked and each present."""
     try:
         views = _view_entries(path)
     except ValueError as err:
         raise ValueError(f"observation file {path}: {err}") from err
-    depths = [path.parent / view["depth"] for view in views]
-    for k, depth in enumerate(depths):
-        if not depth.is_file():
-            raise FileNotFoundError(f"observation file {path}: view {k}: depth file {depth} not found")
-    return depths
+    named = []
+    for k, view in enumerate(views):
+        for role in ("depth", "mask"):
+            if role in view:
+                named.append(path.parent / view[role])
+                if not named[-1].is_file():
+                    raise FileNotFoundError(f"observation file {path}: view {k}: {role} file {named[-1]} not found")
+    return named
 
 
 def voxelize_points(points: np.ndarray, resolution: int) -> np.ndarray:

@@ -227,7 +227,7 @@ MALFORMED_OBSERVATIONS = [
     ("no views", {"views": []}, "non-empty list of views"),
     ("views a dict", {"views": _view()}, "non-empty list of views"),
     ("a view without K", {"views": [{"depth": "d.npy", "cam_to_world": np.eye(4).tolist()}]}, r"view 0 lacks \['K'\]"),
-    ("depth not a name", {"views": [_view(depth=3)]}, "must be the name of a .npy file"),
+    ("depth not a name", {"views": [_view(depth=3)]}, "must be the name of a .npy or 16-bit .png file"),
     ("missing depth file", {"views": [_view(depth="gone.npy")]}, "view 0: depth file .*gone.npy not found"),
     ("zero focal", {"views": [_view(K=[[0, 0, 16], [0, 0, 16], [0, 0, 1]])]}, "focal lengths must be positive"),
     ("negative focal", {"views": [_view(K=[[-30, 0, 16], [0, -30, 16], [0, 0, 1]])]}, "must be positive"),
@@ -426,3 +426,43 @@ def test_a_depth_view_may_be_a_16_bit_png_with_its_scale(tmp_path):
     Image.fromarray((millimetres // 10).astype(np.uint8)).save(tmp_path / "d8.png")
     with pytest.raises(ValueError, match="must be a 16-bit single-channel PNG"):
         rays("eight_bit", depth="d8.png", depth_scale=0.01)
+
+
+def test_a_depth_views_mask_keeps_only_the_objects_readings(tmp_path):
+    """A scene's depth sees the table and other objects too, and every reading inside the cube
+    became the object's surface; a view's "mask" keeps the object's pixels only: the rays equal
+    those of the object's depth alone, the rest counted, and the mask enters the files' digest."""
+    from PIL import Image
+
+    from pipeline.summary import observation_line
+    from stages.observations import files_digest, load_user_observation
+
+    rows, cols = np.indices((32, 32))
+    on_object = (rows - 16) ** 2 + (cols - 16) ** 2 < 64
+    np.save(tmp_path / "scene.npy", np.where(on_object, 1.5, 1.8))
+    np.save(tmp_path / "object.npy", np.where(on_object, 1.5, 0.0))
+    Image.fromarray(on_object.astype(np.uint8) * 255).save(tmp_path / "m.png")
+    pose = np.eye(4)
+    pose[:3, 3] = [0, 0, -1.9]
+    view = {"K": [[30, 0, 16], [0, 30, 16], [0, 0, 1]], "cam_to_world": pose.tolist()}
+
+    def write(name: str, **extra) -> Path:
+        (tmp_path / f"{name}.json").write_text(json.dumps({"views": [view | extra]}))
+        return tmp_path / f"{name}.json"
+
+    masked = load_user_observation(write("masked", depth="scene.npy", mask="m.png"))
+    alone = load_user_observation(write("alone", depth="object.npy"))
+    np.testing.assert_array_equal(masked.points, alone.points)
+    assert masked.dropped_outside_mask == 32 * 32 - on_object.sum() and alone.dropped_outside_mask == 0
+    assert f"; {masked.dropped_outside_mask} depth readings outside their views' masks left out" in \
+        observation_line({"masked": {"file": "masked.json", **masked.counts()}})
+    before = files_digest([tmp_path / "masked.json"])
+    Image.fromarray(np.pad(on_object[1:], ((0, 1), (0, 0))).astype(np.uint8) * 255).save(tmp_path / "m.png")
+    assert files_digest([tmp_path / "masked.json"]) != before, "the mask's content enters the key"
+    Image.fromarray(np.ones((16, 32), np.uint8)).save(tmp_path / "small.png")
+    with pytest.raises(ValueError, match=r"view 0: mask small\.png is 32x16, its depth 32x32"):
+        load_user_observation(write("small", depth="scene.npy", mask="small.png"))
+    with pytest.raises(FileNotFoundError, match=r"view 0: mask file .*gone\.png not found"):
+        files_digest([write("gone", depth="scene.npy", mask="gone.png")])
+    with pytest.raises(ValueError, match='"mask" must be the name of an image file'):
+        load_user_observation(write("number", depth="scene.npy", mask=3))

@@ -2,6 +2,7 @@
 #   <root>/<object_id>.npz  with points (N, 3) and origins (N, 3) or origin (3,), or
 #   <root>/<object_id>.json listing depth views {"depth": "<file.npy>", "K": 3x3, "cam_to_world": 4x4}
 #   (or "depth": a 16-bit "<file.png>" with "depth_scale": depth = value x depth_scale, 0.001 for millimetres).
+#   A view's optional "mask" (an image, non-zero on the object) drops every other reading (the table, other objects).
 # Non-finite points are dropped and counted; a file with no point inside the cube is refused.
 # They replace the rays of `ours`, `ours_mv` and `spacecontrol`; the conditioning image and the
 # pointmap of `matching_cond` still come from the render stage. The cache key holds the files'

@@ -196,7 +196,7 @@ def read_capture(folder: str | Path, find_object: bool = True, rule: ObjectRule 
     rgb, alpha = _read_rgb(rgb_path, notes)
     depth, dropped = _read_depth(depth_path, camera.get("depth_scale"))
     mask_path = folder / MASK_FILE
-    mask = _read_mask(mask_path) if mask_path.is_file() else None
+    mask = read_mask(mask_path) if mask_path.is_file() else None
     _check_sizes(folder, {rgb_path.name: rgb.shape[:2], depth_path.name: depth.shape}, mask)
     K = camera["K"]
     _check_principal_point(folder / CAMERA_FILE, K, rgb.shape[1], rgb.shape[0])
@@ -404,8 +404,9 @@ def _read_rgb(path: Path, notes: list[str]) -> tuple[np.ndarray, np.ndarray | No
     return np.ascontiguousarray(array[..., :3]), alpha
 
 
-def _read_mask(path: Path) -> np.ndarray:
-    """mask.png as bool (non-zero on the object; colour masks: any non-zero colour channel)."""
+def read_mask(path: Path) -> np.ndarray:
+    """A mask image as bool (non-zero on the object; colour masks: any non-zero colour channel);
+    an empty one is refused."""
     img = _open_image(path)
     if img.mode == "P":
         img = img.convert("RGB")
