@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stages.rendering.cameras import Camera, backproject, check_principal_point
+from stages.rendering.cameras import Camera, backproject, check_principal_point, rigid_inverse
 
 
 @dataclass
@@ -121,9 +121,10 @@ def load_user_observation(path: str | Path, to_canonical: np.ndarray | None = No
     if to_canonical is not None:
         rays = moved(rays, to_canonical)
     if not inside_cube(rays.points).any():
+        hint = pose_hint(path, to_canonical) if path.suffix == ".json" else ""
         raise ValueError(f"observation file {path}: none of its {len(rays)} points lies inside the canonical "
                          "cube [-0.5, 0.5]^3 (is it in the object's canonical frame? one in its mesh file's frame needs "
-                         "observations.frame=mesh)")
+                         f"observations.frame=mesh){hint}")
     rays.origins_among_points = int(origins_among_points(rays).sum())
     if rays.origins_among_points > MAX_ORIGINS_AMONG_POINTS * len(rays):
         raise ValueError(f"observation file {path}: {rays.origins_among_points} of its {len(rays)} rays start inside "
@@ -177,6 +178,18 @@ def _read_observation(path: Path) -> RaySet:
         return _read_points(path)
     if path.suffix != ".json":
         raise ValueError("expected a .npz point file or a .json list of depth views")
+    depths, cams, invalid, outside = _read_views(path)
+    if not any((d > 0).any() for d in depths):
+        raise ValueError(f"none of its {len(depths)} depth views has a reading (every pixel is 0 or invalid, or "
+                         "outside its mask)")
+    rays = from_views(depths, cams, list(range(len(cams))))
+    rays.dropped_invalid_depth, rays.dropped_outside_mask = invalid, outside
+    return rays
+
+
+def _read_views(path: Path) -> tuple[list[np.ndarray], list[Camera], int, int]:
+    """A depth-view file's depth maps (masked), cameras, and the counts of invalid pixels and of
+    readings outside the masks."""
     depths, cams, invalid, outside = [], [], 0, 0
     for k, view in enumerate(_view_entries(path)):
         depth, bad = _depth_view(path.parent / view["depth"], k, _depth_scale(view, k))
@@ -185,12 +198,33 @@ def _read_observation(path: Path) -> RaySet:
         depths.append(depth)
         invalid += bad
         outside += masked
-    if not any((d > 0).any() for d in depths):
-        raise ValueError(f"none of its {len(depths)} depth views has a reading (every pixel is 0 or invalid, or "
-                         "outside its mask)")
-    rays = from_views(depths, cams, list(range(len(cams))))
-    rays.dropped_invalid_depth, rays.dropped_outside_mask = invalid, outside
-    return rays
+    return depths, cams, invalid, outside
+
+
+_FLIP_YZ = np.diag([1.0, -1.0, -1.0, 1.0])
+
+POSE_MISREADINGS = (
+    ("cam_to_world in OpenGL / Blender camera axes (y up, z backward)", "negate its second and third columns",
+     lambda pose: pose @ _FLIP_YZ),
+    ("a world-to-camera matrix", "give its inverse", rigid_inverse),
+    ("a world-to-camera matrix in OpenGL / Blender camera axes", "invert it, then negate the second and third columns",
+     lambda pose: rigid_inverse(pose) @ _FLIP_YZ),
+)
+"""Common ways a depth view's pose is given wrongly: (what the pose would then be, how to mend
+it, the pose read that way)."""
+
+
+def pose_hint(path: Path, to_canonical: np.ndarray | None = None) -> str:
+    """For a depth-view file none of whose points lies in the cube: the first common misreading of
+    its poses (POSE_MISREADINGS) under which most of its points would, as advice ('' if none)."""
+    depths, cams, _, _ = _read_views(path)
+    for reading, mend, pose in POSE_MISREADINGS:
+        rays = from_views(depths, [replace(c, cam_to_world=pose(c.cam_to_world)) for c in cams], list(range(len(cams))))
+        rays = rays if to_canonical is None else moved(rays, to_canonical)
+        share = float(inside_cube(rays.points).mean())
+        if share > 0.5:
+            return f"; read as {reading}, {share:.0%} of them would: {mend}"
+    return ""
 
 
 def _masked(depth: np.ndarray, view: dict, folder: Path, index: int) -> tuple[np.ndarray, int]:

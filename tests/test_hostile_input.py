@@ -466,3 +466,32 @@ def test_a_depth_views_mask_keeps_only_the_objects_readings(tmp_path):
         files_digest([write("gone", depth="scene.npy", mask="gone.png")])
     with pytest.raises(ValueError, match='"mask" must be the name of an image file'):
         load_user_observation(write("number", depth="scene.npy", mask=3))
+
+
+@pytest.mark.parametrize("misread, mend", [
+    (lambda pose: pose @ np.diag([1.0, -1.0, -1.0, 1.0]), "OpenGL / Blender camera axes (y up, z backward), 100% of them "
+                                                         "would: negate its second and third columns"),
+    (np.linalg.inv, "read as a world-to-camera matrix, 100% of them would: give its inverse"),
+    (lambda pose: np.linalg.inv(pose @ np.diag([1.0, -1.0, -1.0, 1.0])),
+     "world-to-camera matrix in OpenGL / Blender camera axes, 100% of them would: invert it, then negate"),
+], ids=["opengl", "world_to_camera", "both"])
+def test_a_depth_view_whose_pose_is_given_the_common_wrong_way_is_refused_with_the_mend(tmp_path, misread, mend):
+    """Poses in OpenGL axes (Blender, NeRF) or world-to-camera matrices put every point outside the
+    cube, and the message only asked about the frame; it now names the misreading that would fit."""
+    from stages.observations import load_user_observation
+    from stages.rendering.cameras import orbit_camera
+
+    camera = orbit_camera(40.0, 25.0, 1.5, 32, 32, 60.0)
+    np.save(tmp_path / "d.npy", np.full((32, 32), 1.5))
+    view = {"depth": "d.npy", "K": camera.K.tolist()}
+    (tmp_path / "right.json").write_text(json.dumps({"views": [view | {"cam_to_world": camera.cam_to_world.tolist()}]}))
+    assert len(load_user_observation(tmp_path / "right.json")) == 32 * 32
+    (tmp_path / "wrong.json").write_text(json.dumps({"views": [view | {"cam_to_world": misread(camera.cam_to_world).tolist()}]}))
+    with pytest.raises(ValueError, match="none of its 1024 points lies inside") as info:
+        load_user_observation(tmp_path / "wrong.json")
+    assert mend in str(info.value)
+    far = camera.cam_to_world.copy()
+    far[:3, 3] += 10.0
+    (tmp_path / "far.json").write_text(json.dumps({"views": [view | {"cam_to_world": far.tolist()}]}))
+    with pytest.raises(ValueError, match=r"observations\.frame=mesh\)$"):
+        load_user_observation(tmp_path / "far.json")
