@@ -23,6 +23,7 @@ from functools import cached_property
 from pathlib import Path
 
 import numpy as np
+from scipy import ndimage
 
 from stages.capture.frame import ObjectFrame
 from stages.capture.io import (CAMERA_FILE, CAPTURE_FILES, DEPTH_NPY, DEPTH_PNG, MASK_FILE, RGB_FILES, Capture,
@@ -34,6 +35,25 @@ VIEWS_DIR = "views"
 VIEW_FILES = (*RGB_FILES, DEPTH_NPY, DEPTH_PNG, MASK_FILE, CAMERA_FILE)
 UP_AGREEMENT_DEG = 5.0
 """Views giving gravity up may disagree by at most this angle (once rotated into one frame)."""
+MIN_SILHOUETTE_AGREEMENT = 0.25
+"""A view whose object points land in the other views' silhouettes less often than this (on
+average over them) has a wrong pose: every point of the object lies inside every silhouette."""
+AGREEMENT_POINTS = 2000
+"""Object points per view used to measure the agreement."""
+AGREEMENT_MARGIN = 0.02
+"""Silhouettes are widened by this fraction of the image diagonal (at least 2 pixels) for pose
+and mask error."""
+
+_FLIP_YZ = np.diag([1.0, -1.0, -1.0, 1.0])
+POSE_MISREADINGS = (
+    ("in OpenGL / Blender camera axes (y up, z backward)", "negate the second and third columns of cam_to_world",
+     lambda pose: pose @ _FLIP_YZ),
+    ("as world-to-camera", "invert cam_to_world", np.linalg.inv),
+    ("as world-to-camera in OpenGL / Blender camera axes", "invert cam_to_world, then negate its second and third "
+     "columns", lambda pose: np.linalg.inv(pose) @ _FLIP_YZ),
+)
+"""Common ways a view's cam_to_world is given wrongly: (how the poses would then read, the mend,
+the pose read that way)."""
 
 
 @dataclass
@@ -128,7 +148,72 @@ def read_capture_set(folder: str | Path, find_object: bool = True, rule: ObjectR
                                                    f"every view in {VIEWS_DIR}/ needs one")
     captures = CaptureSet(folder, folder.name, views, tuple(v.name for v in view_folders))
     _check_up_agreement(captures, view_folders)
+    _check_silhouette_agreement(captures, view_folders)
     return captures
+
+
+def silhouette_agreement(captures: CaptureSet, poses: list[np.ndarray] | None = None) -> np.ndarray:
+    """(V, V) fractions: entry (j, i) is how many of view j's object points (up to
+    AGREEMENT_POINTS) land, through the poses (the views' own by default), in front of camera i and
+    inside its silhouette widened by AGREEMENT_MARGIN; the diagonal is NaN. Every point of an
+    object lies inside each silhouette of it, so correct poses give fractions near 1."""
+    poses = poses or [captures.cam_to_world(i) for i in range(len(captures.views))]
+    near = [_widened(view.mask) for view in captures.views]
+    fractions = np.full((len(poses),) * 2, np.nan)
+    for j, points in enumerate(captures.view_points):
+        points = points[:: max(1, len(points) // AGREEMENT_POINTS)]
+        for i, view in enumerate(captures.views):
+            if i != j:
+                fractions[j, i] = _inside(transform_points(points, np.linalg.inv(poses[i]) @ poses[j]), view.K, near[i])
+    return fractions
+
+
+def _widened(mask: np.ndarray) -> np.ndarray:
+    """The mask grown by AGREEMENT_MARGIN of the image diagonal (at least 2 pixels)."""
+    margin = max(2.0, AGREEMENT_MARGIN * float(np.hypot(*mask.shape)))
+    return ndimage.distance_transform_edt(~mask) <= margin
+
+
+def _inside(points: np.ndarray, K: np.ndarray, mask: np.ndarray) -> float:
+    """The fraction of camera-frame points in front of the camera whose pixel lies in ``mask``."""
+    z = points[:, 2]
+    front = z > 1e-9
+    safe = np.where(front, z, 1.0)
+    cols = np.floor(K[0, 0] * points[:, 0] / safe + K[0, 2]).astype(np.int64)
+    rows = np.floor(K[1, 1] * points[:, 1] / safe + K[1, 2]).astype(np.int64)
+    seen = front & (cols >= 0) & (cols < mask.shape[1]) & (rows >= 0) & (rows < mask.shape[0])
+    return float(mask[rows[seen], cols[seen]].sum()) / max(len(points), 1)
+
+
+def _check_silhouette_agreement(captures: CaptureSet, view_folders: list[Path]) -> None:
+    """Each view's object points land in the other views' silhouettes (MIN_SILHOUETTE_AGREEMENT on
+    average), else its cam_to_world is wrong: the error names the view that agrees least, and the
+    common misreading of the poses (POSE_MISREADINGS) that would make the views agree, if one does.
+    Skipped where a view has no mask."""
+    if any(view.mask is None for view in captures.views):
+        return
+    agreement = np.nanmean(silhouette_agreement(captures), axis=1)
+    worst = int(np.argmin(agreement))
+    if agreement[worst] >= MIN_SILHOUETTE_AGREEMENT:
+        return
+    raise CaptureError(view_folders[worst] / CAMERA_FILE,
+                       f"its object points land in the other views' silhouettes {agreement[worst]:.0%} of the time "
+                       f"(at least {MIN_SILHOUETTE_AGREEMENT:.0%} expected; every point of the object lies inside each "
+                       "silhouette): its cam_to_world looks wrong (camera to world, OpenCV camera axes x right, y down, "
+                       f"z forward, metres){_misreading_hint(captures, worst)}")
+
+
+def _misreading_hint(captures: CaptureSet, worst: int) -> str:
+    """Advice naming the first misreading, of every pose or of view ``worst``'s alone, under which
+    the views would agree ('' if none)."""
+    poses = [captures.cam_to_world(i) for i in range(len(captures.views))]
+    for reading, mend, read in POSE_MISREADINGS:
+        for which, changed in (("every pose", range(len(poses))), (f"{captures.view_names[worst]}'s pose", [worst])):
+            trial = [read(p) if i in changed else p for i, p in enumerate(poses)]
+            score = float(np.nanmean(silhouette_agreement(captures, trial)))
+            if score >= 2 * MIN_SILHOUETTE_AGREEMENT:
+                return f"; with {which} read {reading} the views agree {score:.0%} of the time: {mend}"
+    return ""
 
 
 def _refuse_mixed(folder: Path) -> None:

@@ -15,7 +15,7 @@ from PIL import Image
 from stages import capture_observations
 from stages.capture.frame import initial_frame
 from stages.capture.io import CaptureError, MissingCaptureFile, capture_points, read_ground_truth
-from stages.capture.multiview import VIEWS_DIR, read_capture_set
+from stages.capture.multiview import VIEWS_DIR, read_capture_set, silhouette_agreement
 from stages.capture.report import (DepthComparison, compare_depth, fitted_centre_scale, metrics_of,
                                    pooled_metrics, stacked)
 from stages.capture.simulate import SensorModel, simulate_capture
@@ -110,6 +110,44 @@ def test_views_whose_up_disagrees_are_refused(exact3, tmp_path):
     with pytest.raises(CaptureError, match="disagrees") as info:
         read_capture_set(folder)
     assert info.value.path == path
+
+
+def test_simulated_views_land_in_each_others_silhouettes(exact3, noisy2):
+    for folder in (exact3, noisy2):
+        fractions = silhouette_agreement(read_capture_set(folder))
+        assert np.all(np.isnan(np.diag(fractions))) and np.nanmin(fractions) > 0.95
+
+
+def _pose_edit(change):
+    """A camera.json edit: cam_to_world changed, gravity up dropped (so the pose check speaks first)."""
+    def edit(data: dict) -> None:
+        data["cam_to_world"] = change(np.array(data["cam_to_world"])).tolist()
+        data.pop("up", None)
+    return edit
+
+
+def test_poses_given_the_common_wrong_ways_are_refused_with_the_mend(exact3, tmp_path):
+    """Poses in OpenGL / Blender camera axes or a world-to-camera matrix put each view's points
+    outside the other silhouettes; the result was written all the same (silhouette IoU 0.0 in the
+    later views). Now refused naming the view and the mend; a pose a little off still reads."""
+    flip = np.diag([1.0, -1.0, -1.0, 1.0])
+    folder = _copy(exact3, tmp_path / "gl")
+    for view in ("view0", "view1", "view2"):
+        path = _edit_camera(folder, view, _pose_edit(lambda pose: pose @ flip))
+    with pytest.raises(CaptureError, match="silhouettes 0% of the time") as info:
+        read_capture_set(folder)
+    assert info.value.path == folder / VIEWS_DIR / "view0" / "camera.json"
+    assert str(info.value).endswith("with every pose read in OpenGL / Blender camera axes (y up, z backward) the views "
+                                    "agree 100% of the time: negate the second and third columns of cam_to_world")
+    folder = _copy(exact3, tmp_path / "w2c")
+    path = _edit_camera(folder, "view2", _pose_edit(np.linalg.inv))
+    with pytest.raises(CaptureError, match="with view2's pose read as world-to-camera the views agree") as info:
+        read_capture_set(folder)
+    assert info.value.path == path and str(info.value).endswith(": invert cam_to_world")
+    turn = trimesh.transformations.rotation_matrix(np.radians(3.0), [0.0, 0.0, 1.0])
+    folder = _copy(exact3, tmp_path / "near")
+    _edit_camera(folder, "view1", _pose_edit(lambda pose: turn @ pose))
+    assert np.nanmin(silhouette_agreement(read_capture_set(folder))) > 0.5
 
 
 def test_views_next_to_a_single_view_or_no_view_are_refused(exact3, tmp_path):
