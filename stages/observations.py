@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stages.rendering.cameras import Camera, backproject, check_principal_point, rigid_inverse
+from stages.rendering.cameras import POSE_MISREADINGS, Camera, backproject, check_principal_point
 
 
 @dataclass
@@ -201,19 +201,6 @@ def _read_views(path: Path) -> tuple[list[np.ndarray], list[Camera], int, int]:
     return depths, cams, invalid, outside
 
 
-_FLIP_YZ = np.diag([1.0, -1.0, -1.0, 1.0])
-
-POSE_MISREADINGS = (
-    ("cam_to_world in OpenGL / Blender camera axes (y up, z backward)", "negate its second and third columns",
-     lambda pose: pose @ _FLIP_YZ),
-    ("a world-to-camera matrix", "give its inverse", rigid_inverse),
-    ("a world-to-camera matrix in OpenGL / Blender camera axes", "invert it, then negate the second and third columns",
-     lambda pose: rigid_inverse(pose) @ _FLIP_YZ),
-)
-"""Common ways a depth view's pose is given wrongly: (what the pose would then be, how to mend
-it, the pose read that way)."""
-
-
 def pose_hint(path: Path, to_canonical: np.ndarray | None = None) -> str:
     """For a depth-view file none of whose points lies in the cube: the first common misreading of
     its poses (POSE_MISREADINGS) under which most of its points would, as advice ('' if none)."""
@@ -223,7 +210,7 @@ def pose_hint(path: Path, to_canonical: np.ndarray | None = None) -> str:
         rays = rays if to_canonical is None else moved(rays, to_canonical)
         share = float(inside_cube(rays.points).mean())
         if share > 0.5:
-            return f"; read as {reading}, {share:.0%} of them would: {mend}"
+            return f"; with the poses read {reading}, {share:.0%} of them would: {mend}"
     return ""
 
 

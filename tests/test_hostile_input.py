@@ -469,11 +469,12 @@ def test_a_depth_views_mask_keeps_only_the_objects_readings(tmp_path):
 
 
 @pytest.mark.parametrize("misread, mend", [
-    (lambda pose: pose @ np.diag([1.0, -1.0, -1.0, 1.0]), "OpenGL / Blender camera axes (y up, z backward), 100% of them "
-                                                         "would: negate its second and third columns"),
-    (np.linalg.inv, "read as a world-to-camera matrix, 100% of them would: give its inverse"),
+    (lambda pose: pose @ np.diag([1.0, -1.0, -1.0, 1.0]), "with the poses read in OpenGL / Blender camera axes (y up, "
+                                                         "z backward), 100% of them would: negate the second and third "
+                                                         "columns of cam_to_world"),
+    (np.linalg.inv, "with the poses read as world-to-camera, 100% of them would: invert cam_to_world"),
     (lambda pose: np.linalg.inv(pose @ np.diag([1.0, -1.0, -1.0, 1.0])),
-     "world-to-camera matrix in OpenGL / Blender camera axes, 100% of them would: invert it, then negate"),
+     "read as world-to-camera in OpenGL / Blender camera axes, 100% of them would: invert cam_to_world, then negate"),
 ], ids=["opengl", "world_to_camera", "both"])
 def test_a_depth_view_whose_pose_is_given_the_common_wrong_way_is_refused_with_the_mend(tmp_path, misread, mend):
     """Poses in OpenGL axes (Blender, NeRF) or world-to-camera matrices put every point outside the

@@ -29,7 +29,7 @@ from stages.capture.frame import ObjectFrame
 from stages.capture.io import (CAMERA_FILE, CAPTURE_FILES, DEPTH_NPY, DEPTH_PNG, MASK_FILE, RGB_FILES, Capture,
                                CaptureError, MissingCaptureFile, ObjectRule, capture_points, read_capture)
 from stages.metrics.alignment import transform_points
-from stages.rendering.cameras import angle_between_deg
+from stages.rendering.cameras import POSE_MISREADINGS, angle_between_deg
 
 VIEWS_DIR = "views"
 VIEW_FILES = (*RGB_FILES, DEPTH_NPY, DEPTH_PNG, MASK_FILE, CAMERA_FILE)
@@ -43,17 +43,6 @@ AGREEMENT_POINTS = 2000
 AGREEMENT_MARGIN = 0.02
 """Silhouettes are widened by this fraction of the image diagonal (at least 2 pixels) for pose
 and mask error."""
-
-_FLIP_YZ = np.diag([1.0, -1.0, -1.0, 1.0])
-POSE_MISREADINGS = (
-    ("in OpenGL / Blender camera axes (y up, z backward)", "negate the second and third columns of cam_to_world",
-     lambda pose: pose @ _FLIP_YZ),
-    ("as world-to-camera", "invert cam_to_world", np.linalg.inv),
-    ("as world-to-camera in OpenGL / Blender camera axes", "invert cam_to_world, then negate its second and third "
-     "columns", lambda pose: np.linalg.inv(pose) @ _FLIP_YZ),
-)
-"""Common ways a view's cam_to_world is given wrongly: (how the poses would then read, the mend,
-the pose read that way)."""
 
 
 @dataclass

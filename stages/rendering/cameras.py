@@ -62,6 +62,20 @@ def rigid_inverse(T: np.ndarray) -> np.ndarray:
     return out
 
 
+_FLIP_YZ = np.diag([1.0, -1.0, -1.0, 1.0])
+
+POSE_MISREADINGS = (
+    ("in OpenGL / Blender camera axes (y up, z backward)", "negate the second and third columns of cam_to_world",
+     lambda pose: pose @ _FLIP_YZ),
+    ("as world-to-camera", "invert cam_to_world", rigid_inverse),
+    ("as world-to-camera in OpenGL / Blender camera axes", "invert cam_to_world, then negate its second and third "
+     "columns", lambda pose: rigid_inverse(pose) @ _FLIP_YZ),
+)
+"""The common ways a user's cam_to_world is given wrongly, for the advice of a refusal: (how the
+poses would then read, the mend, the pose so read). Blender and NeRF write OpenGL camera axes;
+many tools store world-to-camera matrices."""
+
+
 def check_rigid(T: np.ndarray, tol: float = 1e-4) -> None:
     """Raise ValueError unless T is a finite 4x4 rigid transform (rotation, det +1)."""
     T = np.asarray(T, dtype=np.float64)
