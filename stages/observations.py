@@ -122,9 +122,11 @@ def load_user_observation(path: str | Path, to_canonical: np.ndarray | None = No
         rays = moved(rays, to_canonical)
     if not inside_cube(rays.points).any():
         hint = pose_hint(path, to_canonical) if path.suffix == ".json" else ""
+        frame = ("is it in the object's canonical frame? one in its mesh file's frame needs observations.frame=mesh"
+                 if to_canonical is None else "moved from its mesh file's frame, observations.frame=mesh: are its "
+                 "units and axes the mesh file's?")
         raise ValueError(f"observation file {path}: none of its {len(rays)} points lies inside the canonical "
-                         "cube [-0.5, 0.5]^3 (is it in the object's canonical frame? one in its mesh file's frame needs "
-                         f"observations.frame=mesh){hint}")
+                         f"cube [-0.5, 0.5]^3 ({frame}){hint}")
     rays.origins_among_points = int(origins_among_points(rays).sum())
     if rays.origins_among_points > MAX_ORIGINS_AMONG_POINTS * len(rays):
         raise ValueError(f"observation file {path}: {rays.origins_among_points} of its {len(rays)} rays start inside "

@@ -116,8 +116,10 @@ def test_files_in_the_mesh_files_frame_are_moved_into_the_canonical_frame(tmp_pa
         np.testing.assert_allclose(b.rays.points, a.rays.points, atol=1e-12)
         np.testing.assert_allclose(b.rays.origins, a.rays.origins, atol=1e-12)
     assert set(mesh_cfg.observations.to_canonical) == {"ball", "box"} and canonical_cfg.observations.to_canonical is None
-    with pytest.raises(ValueError, match="none of its .* points lies inside .* observations.frame=mesh"):
+    with pytest.raises(ValueError, match="none of its .* points lies inside .* needs observations.frame=mesh"):
         Experiment(_mesh_cfg(tmp_path, "mesh"), progress=False)
+    with pytest.raises(ValueError, match=r"moved from its mesh file's frame, observations.frame=mesh: are its units"):
+        Experiment(_mesh_cfg(tmp_path, "canonical", "observations.frame=mesh"), progress=False)
 
     def sample_key() -> str:
         return str(Experiment(_mesh_cfg(tmp_path, "mesh", "observations.frame=mesh"), progress=False)
