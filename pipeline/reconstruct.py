@@ -85,11 +85,25 @@ def publish(entry: Path, out: Path, names: tuple[str, ...]) -> None:
         shutil.rmtree(aside, ignore_errors=True)
 
 
+def check_one_capture(folder: Path) -> None:
+    """Refuse a folder of several captures: reconstruct publishes one result, so it computed every
+    capture in it and published only the first."""
+    from stages.datasets.captures import capture_folders, is_capture_folder
+
+    if folder.is_dir() and not is_capture_folder(folder):
+        names = [p.name for p in capture_folders(folder)]
+        shown = ", ".join(names[:5]) + (f" and {len(names) - 5} more" if len(names) > 5 else "")
+        raise ValueError(f"capture={folder} is a folder of {len(names)} captures ({shown}), not one capture: give one "
+                         f"(capture={folder / names[0]}), or run them all with python -m pipeline dataset=captures "
+                         f"dataset.root={folder}")
+
+
 def reconstruct(cfg: DictConfig) -> Path:
     """Run (or reuse) the capture's job and publish its result; returns the output folder."""
     from pipeline.__main__ import run_job
     from pipeline.experiment import Experiment
 
+    check_one_capture(Path(cfg.capture))
     if cfg.out:
         check_output_folder(Path(cfg.out))
     run_job(cfg)

@@ -162,6 +162,20 @@ def test_bad_input_is_one_error_line_and_writes_nothing(tmp_path, capsys):
     assert capsys.readouterr().err.startswith("error: give the capture folder")
 
 
+def test_a_folder_of_captures_is_refused_naming_them(tmp_path, capsys):
+    """reconstruct publishes one result: given a folder of captures it computed them all and
+    published the first alone, without a word."""
+    from pipeline.reconstruct import run
+
+    for name in ("mug", "shoe"):
+        write_capture(tmp_path / "captures" / name)
+    outputs = tmp_path / "outputs"
+    assert run(compose_config([f"capture={tmp_path / 'captures'}", f"paths.outputs={outputs}"], name="reconstruct")) == 2
+    err = capsys.readouterr().err
+    assert f"is a folder of 2 captures (mug, shoe), not one capture: give one (capture={tmp_path / 'captures' / 'mug'})" in err
+    assert "python -m pipeline dataset=captures" in err and not outputs.exists()
+
+
 def test_an_out_that_is_not_a_reconstruction_folder_is_refused_and_kept(tmp_path, capsys):
     """Publishing replaces the whole output folder, so a file, or a folder holding anything a
     reconstruction did not write, is refused before any work and left as it was."""
