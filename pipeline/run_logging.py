@@ -111,10 +111,10 @@ def shape_files(experiment: Experiment) -> dict[str, list[tuple[Path, str]]]:
 
 
 def log_shapes(run: JobRun, experiment: Experiment) -> list[str]:
-    """With ``tracking.log_meshes``: every branch's decoded shapes as ``meshes/<node>/<object>.ply``
-    (canonical frame), and, for objects read from mesh files, ``meshes/to_file_frame.json``: the
-    4x4 similarity from the canonical frame back to each mesh file's own frame. Returns what it
-    logged (folders end in /)."""
+    """With ``tracking.log_meshes``: every branch's result shapes as ``meshes/<node>/<object>.ply``
+    (each in its stage's ``shapes_frame``), and, for objects read from mesh files,
+    ``meshes/to_file_frame.json``: the 4x4 similarity from the canonical frame back to each mesh
+    file's own frame. Returns what it logged (folders end in /)."""
     if not experiment.cfg.tracking.get("log_meshes", False):
         return []
     folders = []
@@ -135,16 +135,20 @@ def log_shapes(run: JobRun, experiment: Experiment) -> list[str]:
 
 def shapes_line(experiment: Experiment, logged: list[str]) -> str:
     """Where a run's shapes are: the folders logged to the run, else the cache folder holding the
-    method's decoded meshes, one entry per object, and how to log them ('' for a graph without
-    result meshes)."""
-    files = shape_files(experiment)
+    method branch's final result meshes (the last node declaring shapes: the decoded shapes, or a
+    capture's reconstruction), one entry per object, in its frame, and how to log them ('' for a
+    graph without result meshes)."""
+    files, runs = shape_files(experiment), experiment.executor.runs
     if logged:
-        return f"meshes logged: {', '.join(logged)} (the shapes in the canonical frame)"
-    method = next((name for name, run in experiment.executor.runs.items() if name in files and run.node.branch == ""), None)
+        frames = {name: runs[name].stage.shapes_frame for name in files if f"meshes/{name}/" in logged}
+        where = (f"the shapes in {next(iter(frames.values()))}" if len(set(frames.values())) == 1
+                 else "; ".join(f"meshes/{name}/ in {frame}" for name, frame in frames.items()))
+        return f"meshes logged: {', '.join(logged)} ({where})"
+    method = next((name for name in reversed(list(runs)) if name in files and runs[name].node.branch == ""), None)
     if method is None or not files[method]:
         return ""
     folder = files[method][0][0].parent.parent
     shape = files[method][0][0].name
     logging = (f"tracking.log_meshes=true logs them to the run as meshes/{method}/" if experiment.cfg.tracking.enabled
                else "no run is tracked, tracking.enabled=false")
-    return f"shapes: {folder}/*/{shape} (canonical frame, one cache entry per object; {logging})"
+    return f"shapes: {folder}/*/{shape} ({runs[method].stage.shapes_frame}, one cache entry per object; {logging})"

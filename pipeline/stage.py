@@ -54,6 +54,8 @@ class Stage:
             required); the tracking logs them as labelled sheets.
         shapes: per-object mesh files among ``writes`` that are a branch's result (the decoded
             shape); with ``tracking.log_meshes`` the tracking logs them, one per object.
+        shapes_frame: the frame those meshes are in (a phrase: "the canonical frame"), for the lines
+            and logs that point to them.
     """
 
     name: str
@@ -65,6 +67,7 @@ class Stage:
     batch: str | None = None
     figures: tuple[str, ...] = ()
     shapes: tuple[str, ...] = ()
+    shapes_frame: str = "the canonical frame"
 
     def __post_init__(self) -> None:
         """Coerce lists to tuples and refuse declarations that would make keys ambiguous."""

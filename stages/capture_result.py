@@ -80,6 +80,7 @@ def stage(cfg: DictConfig) -> Stage:
     return Stage(name="capture_result", version=1,
                  reads=("captures.report", "captures.refine_rounds", "captures.depth_fit", *sample.stage(cfg).reads),
                  needs=("decode", "render_observations"), writes=result_files(cfg), figures=("overlay.png",),
+                 shapes=("mesh.ply",), shapes_frame="each capture's camera frame (with views, its poses' world frame), in metres",
                  doc="Each capture's reconstruction in its frame (camera, or world with views), overlay and report.")
 
 

@@ -268,6 +268,27 @@ def test_the_shapes_line_says_how_to_log_the_shapes_only_where_a_run_is_tracked(
     experiment.executor.runs = experiment.executor.resolve()
     line = shapes_line(experiment, [])
     folder = experiment.executor.runs["decode"].entries[0].parent
-    assert line.startswith(f"shapes: {folder}/*/pred.ply (canonical frame")
+    assert line.startswith(f"shapes: {folder}/*/pred.ply (the canonical frame")
     assert ("tracking.log_meshes=true logs them to the run as meshes/decode/" in line) == tracked
     assert ("tracking.enabled=false" in line) != tracked
+
+
+def test_a_capture_runs_shapes_line_points_to_its_reconstruction_in_its_own_frame(tmp_path: Path) -> None:
+    """A capture's result is its reconstruction in the camera (or world) frame; the line pointed to
+    the canonical decoded shapes instead."""
+    from pipeline.experiment import Experiment
+    from pipeline.run_logging import shapes_line
+    from tests.capture.util import write_capture
+    from tests.conftest import compose_config
+
+    write_capture(tmp_path / "captures" / "mug")
+    cfg = compose_config(["debug=default", f"paths.outputs={tmp_path / 'out'}", "dataset=captures",
+                          f"dataset.root={tmp_path / 'captures'}", "dataset.num_objects=null"])
+    experiment = Experiment(cfg, progress=False)
+    experiment.executor.runs = experiment.executor.resolve()
+    folder = experiment.executor.runs["capture_result"].entries[0].parent
+    assert shapes_line(experiment, []).startswith(f"shapes: {folder}/*/mesh.ply (each capture's camera frame (with "
+                                                  "views, its poses' world frame), in metres, one cache entry per object")
+    assert shapes_line(experiment, ["meshes/decode/", "meshes/capture_result/"]) == (
+        "meshes logged: meshes/decode/, meshes/capture_result/ (meshes/decode/ in the canonical frame; "
+        "meshes/capture_result/ in each capture's camera frame (with views, its poses' world frame), in metres)")
