@@ -21,7 +21,7 @@ from pipeline import config as _config  # noqa: F401  (registers ${repo_root:})
 from pipeline.cache import atomic_write_bytes
 from pipeline.experiment import Experiment
 from pipeline.graph import BASELINE_PREFIX, METHOD_PREFIX, RENDER
-from pipeline.validate import bad_input_exits, validate
+from pipeline.validate import bad_input_exits, check_mesh_dataset, validate
 from stages.datasets.meshing import load_mesh
 from stages.metrics.heatmaps import render_views
 from stages.rendering.cameras import orbit_camera
@@ -81,6 +81,7 @@ def figure_object_count(cfg: DictConfig) -> int:
 def main(cfg: DictConfig) -> None:
     """Run (or reuse) the experiment on the first objects and draw ground truth | prior | method."""
     with bad_input_exits():
+        check_mesh_dataset(cfg, "pipeline.figure")
         check_figure(cfg.figure)
         with open_dict(cfg):
             cfg.dataset.num_objects = figure_object_count(cfg)

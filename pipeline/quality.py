@@ -50,7 +50,7 @@ from pipeline.cache import write_report
 from pipeline.experiment import Experiment
 from pipeline.graph import BASELINE_PREFIX, METHOD_PREFIX, OBSERVATIONS, RENDER, method_config
 from pipeline.summary import labelled_grid
-from pipeline.validate import bad_input_exits
+from pipeline.validate import bad_input_exits, check_mesh_dataset
 from stages.align_score import uncertainty_terms, volume_terms, voxel_iou
 from stages.datasets.meshing import load_mesh, occupancy_grid
 from stages.decode import logits_to_mesh
@@ -270,6 +270,7 @@ def main(cfg: DictConfig) -> None:
     torch.set_num_threads(cfg.threads)
     cfg.summary.prior_baseline = True
     with bad_input_exits():
+        check_mesh_dataset(cfg, "pipeline.quality")
         experiment = Experiment(cfg)
     outcome = experiment.run()
     result = summarise(cfg, outcome, reference_rows(experiment), shuffled_cd(experiment))

@@ -62,6 +62,17 @@ def _number(cfg: DictConfig, key: str, minimum: float = 0.0, integer: bool = Fal
     check_number(key, _value(cfg, key), minimum, integer)
 
 
+def check_mesh_dataset(cfg: DictConfig, entry: str) -> None:
+    """Refuse, before any work, an entry point that compares against each object's ground-truth
+    mesh when the dataset is a folder of captures (which has none: it failed after the whole run)."""
+    if cfg.dataset.get("graph") == "capture":
+        raise ConfigError(f"dataset={cfg.dataset.name}: python -m {entry} compares each shape with its object's "
+                          "ground-truth mesh, and captures have none; a capture's reconstruction is measured against "
+                          "its own depth (report.json of python -m pipeline.reconstruct, or python -m pipeline "
+                          "dataset=captures), and simulated captures against their meshes by python -m "
+                          "pipeline.capture_bench")
+
+
 def one_line(exc: BaseException) -> str:
     """An exception's message and notes on one line."""
     return "; ".join(part.strip() for part in [str(exc), *getattr(exc, "__notes__", [])] if part.strip())

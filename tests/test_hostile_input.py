@@ -395,6 +395,22 @@ def test_the_measuring_entry_points_refuse_bad_input_in_one_line(entry, override
     assert not (tmp_path / "cache").exists() and not (tmp_path / "capture_bench").exists()
 
 
+@pytest.mark.parametrize("entry", ["pipeline.quality", "pipeline.figure"])
+def test_the_ground_truth_entry_points_refuse_a_folder_of_captures(entry, tmp_path):
+    """Captures have no ground-truth mesh: quality and the figure failed with a KeyError trace
+    after running every capture; now one error line before any work, naming the dataset."""
+    from tests.capture.util import write_capture
+
+    write_capture(tmp_path / "captures" / "mug")
+    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"} | {"PYOPENGL_PLATFORM": "egl"}
+    done = subprocess.run([sys.executable, "-m", entry, f"paths.outputs={tmp_path / 'out'}", "debug=default",
+                           "dataset=captures", f"dataset.root={tmp_path / 'captures'}", "dataset.num_objects=null"],
+                          cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2 and "Traceback" not in done.stderr, done.stderr[-2000:]
+    assert done.stderr.strip().splitlines()[-1].startswith(f"error: dataset=captures: python -m {entry} compares")
+    assert not (tmp_path / "out" / "cache").exists()
+
+
 def test_a_depth_view_may_be_a_16_bit_png_with_its_scale(tmp_path):
     """Scanning datasets ship depth as 16-bit PNGs in millimetres; such a view (with its
     "depth_scale") gives the rays its metric .npy gives, and a scale that is missing, misplaced or
