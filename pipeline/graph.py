@@ -13,6 +13,7 @@ from omegaconf import DictConfig, OmegaConf
 from pipeline.config import CONF_DIR
 from pipeline.executor import Graph, Node
 from stages import align_score, decode, novel_views, observe, render_observations, sample
+from stages.datasets.captures import is_capture_dataset
 
 RENDER, NOVEL, OBSERVATIONS = "render_observations", "novel_views", "observations"
 METHOD_PREFIX, BASELINE_PREFIX = "", "prior_"
@@ -49,7 +50,7 @@ def observation_graph() -> Graph:
 def experiment_graph(cfg: DictConfig) -> Graph:
     """The nodes one experiment runs and the nodes holding each branch's per-object metrics; a
     dataset naming another graph (`dataset.graph: capture`) runs that one."""
-    if cfg.dataset.get("graph") == "capture":
+    if is_capture_dataset(cfg):
         from pipeline.capture_graph import capture_graph
 
         return capture_graph(cfg)

@@ -274,10 +274,11 @@ def main(cfg: DictConfig) -> None:
         experiment = Experiment(cfg)
     outcome = experiment.run()
     result = summarise(cfg, outcome, reference_rows(experiment), shuffled_cd(experiment))
-    result["overrides"] = recorded_overrides(task_overrides())
+    overrides = task_overrides()
+    result["overrides"] = recorded_overrides(overrides)
     out = Path(cfg.paths.outputs) / "quality"
     md = to_markdown(result)
-    kept = named_stem(cfg, task_overrides())
+    kept = named_stem(cfg, overrides)
     for stem in ("quality", kept):
         write_report(out, stem, result, md)
     run = experiment.executor.runs[experiment.graph.results[BASELINE_PREFIX]]

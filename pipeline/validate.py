@@ -14,6 +14,7 @@ from hydra.errors import InstantiationException
 from hydra.utils import instantiate
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
+from stages.datasets.captures import is_capture_dataset
 from stages.guidance.lattice_kernel import ENERGY_KERNELS, KernelUnavailable, use_kernel
 from stages.guidance.ray_likelihood import REDUCTIONS, TERMS
 from stages.methods.ours import guidance_settings
@@ -65,7 +66,7 @@ def _number(cfg: DictConfig, key: str, minimum: float = 0.0, integer: bool = Fal
 def check_mesh_dataset(cfg: DictConfig, entry: str) -> None:
     """Refuse, before any work, an entry point that compares against each object's ground-truth
     mesh when the dataset is a folder of captures (which has none: it failed after the whole run)."""
-    if cfg.dataset.get("graph") == "capture":
+    if is_capture_dataset(cfg):
         raise ConfigError(f"dataset={cfg.dataset.name}: python -m {entry} compares each shape with its object's "
                           "ground-truth mesh, and captures have none; a capture's reconstruction is measured against "
                           "its own depth (report.json of python -m pipeline.reconstruct, or python -m pipeline "
@@ -187,7 +188,7 @@ def validate(cfg: DictConfig) -> None:
     if cfg.observations.source == "files":
         _require(cfg.observations.get("frame") in OBSERVATION_FRAMES, "observations.frame", cfg.observations.get("frame"),
                  f"must be one of {OBSERVATION_FRAMES}")
-        _require(cfg.dataset.get("graph") != "capture", "observations.source", "files",
+        _require(not is_capture_dataset(cfg), "observations.source", "files",
                  f"dataset={cfg.dataset.name} takes its rays from each capture's own depth, in a frame it estimates; "
                  "the files would replace them (leave observations at its default)")
     component(cfg, "dataset")

@@ -3,4 +3,4 @@ enabled: true
 uri: null
 experiment: obsguide
 sweep_name: null
-log_meshes: false   # log each branch's decoded shapes to the run: meshes/<node>/<object>.ply (canonical frame, z up)
+log_meshes: false   # log each branch's result shapes to the run: meshes/<node>/<object>.ply (decoded: canonical frame, z up; a capture's: its own)

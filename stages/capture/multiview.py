@@ -29,7 +29,7 @@ from stages.capture.frame import ObjectFrame
 from stages.capture.io import (CAMERA_FILE, CAPTURE_FILES, DEPTH_NPY, DEPTH_PNG, MASK_FILE, RGB_FILES, Capture,
                                CaptureError, MissingCaptureFile, ObjectRule, capture_points, read_capture)
 from stages.metrics.alignment import transform_points
-from stages.rendering.cameras import POSE_MISREADINGS, angle_between_deg
+from stages.rendering.cameras import POSE_MISREADINGS, Camera, angle_between_deg, project
 
 VIEWS_DIR = "views"
 VIEW_FILES = (*RGB_FILES, DEPTH_NPY, DEPTH_PNG, MASK_FILE, CAMERA_FILE)
@@ -147,13 +147,14 @@ def silhouette_agreement(captures: CaptureSet, poses: list[np.ndarray] | None = 
     inside its silhouette widened by AGREEMENT_MARGIN; the diagonal is NaN. Every point of an
     object lies inside each silhouette of it, so correct poses give fractions near 1."""
     poses = poses or [captures.cam_to_world(i) for i in range(len(captures.views))]
+    cameras = [Camera(view.K, pose, view.width, view.height) for view, pose in zip(captures.views, poses)]
     near = [_widened(view.mask) for view in captures.views]
     fractions = np.full((len(poses),) * 2, np.nan)
     for j, points in enumerate(captures.view_points):
-        points = points[:: max(1, len(points) // AGREEMENT_POINTS)]
-        for i, view in enumerate(captures.views):
+        world = transform_points(points[:: max(1, len(points) // AGREEMENT_POINTS)], poses[j])
+        for i, camera in enumerate(cameras):
             if i != j:
-                fractions[j, i] = _inside(transform_points(points, np.linalg.inv(poses[i]) @ poses[j]), view.K, near[i])
+                fractions[j, i] = _inside(world, camera, near[i])
     return fractions
 
 
@@ -163,14 +164,11 @@ def _widened(mask: np.ndarray) -> np.ndarray:
     return ndimage.distance_transform_edt(~mask) <= margin
 
 
-def _inside(points: np.ndarray, K: np.ndarray, mask: np.ndarray) -> float:
-    """The fraction of camera-frame points in front of the camera whose pixel lies in ``mask``."""
-    z = points[:, 2]
-    front = z > 1e-9
-    safe = np.where(front, z, 1.0)
-    cols = np.floor(K[0, 0] * points[:, 0] / safe + K[0, 2]).astype(np.int64)
-    rows = np.floor(K[1, 1] * points[:, 1] / safe + K[1, 2]).astype(np.int64)
-    seen = front & (cols >= 0) & (cols < mask.shape[1]) & (rows >= 0) & (rows < mask.shape[0])
+def _inside(points: np.ndarray, camera: Camera, mask: np.ndarray) -> float:
+    """The fraction of world points in front of ``camera`` whose pixel lies in ``mask``
+    (`project` puts the depth of points behind the camera at its floor, 1e-6)."""
+    cols, rows, z = project(points, camera)
+    seen = (z > 1e-6) & (cols >= 0) & (cols < mask.shape[1]) & (rows >= 0) & (rows < mask.shape[0])
     return float(mask[rows[seen], cols[seen]].sum()) / max(len(points), 1)
 
 

@@ -16,11 +16,18 @@ from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
+from omegaconf import DictConfig
+
 from stages.capture.io import CaptureError, MissingCaptureFile
 from stages.capture.multiview import VIEW_FILES, VIEWS_DIR, has_views, read_capture_set
 from stages.datasets.loaders import Dataset, ObjectSpec
 
 CAPTURE_GRAPH = "capture"
+
+
+def is_capture_dataset(cfg: DictConfig) -> bool:
+    """Whether the configured dataset is captures, which run the capture graph (no ground-truth mesh)."""
+    return cfg.dataset.get("graph") == CAPTURE_GRAPH
 
 
 def is_capture_folder(folder: Path) -> bool:
