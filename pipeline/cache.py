@@ -8,7 +8,8 @@ an entry that fails verification later (truncated, edited, no manifest) is remov
 and rebuilt by the next run.
 
 Key choice (what makes two configs share cache): the key is the sha256 of the canonical JSON of
-{stage, version, params, upstream}. Canonical JSON sorts keys, has no whitespace, writes floats with
+{stage, version, code, params, upstream}; code is the digest of the source the stage runs
+(`pipeline.sources`). Canonical JSON sorts keys, has no whitespace, writes floats with
 Python's shortest round-trip repr, and turns integral floats into ints first, so
 `guidance.lambda_g=4` and `=4.0` share an entry while 0.1 and 0.10000001 do not. Only the keys a
 stage declares enter its params, so paths, tracking settings, timestamps and hydra.* never do.
@@ -37,6 +38,7 @@ from typing import Any
 
 from omegaconf import DictConfig
 
+from pipeline.sources import source_digest, target_modules
 from pipeline.stage import Stage, read_params
 from stages.atomic import (atomic_save_npz, atomic_write_bytes, atomic_write_json, atomic_write_text, write_report,  # noqa: F401
                            fsync_dir)
@@ -130,8 +132,13 @@ class StageKey(str):
         return str(self[:SHORT_KEY_LEN])
 
 
-def stage_key(stage: Stage, cfg: DictConfig, upstream_keys: Mapping[str, str] | None = None) -> StageKey:
+def stage_key(stage: Stage, cfg: DictConfig, upstream_keys: Mapping[str, str] | None = None,
+              module: str | None = None) -> StageKey:
     """The cache key of `stage` under `cfg`, given the full keys of exactly the stages it needs.
+
+    ``module`` names the stage's module: its source, and that of every ``_target_`` component
+    among the params, enters the key through :func:`pipeline.sources.source_digest`, so an edit
+    to the code recomputes what it changes.
 
     A missing upstream key raises KeyError naming it; an upstream key the stage does not need
     raises ValueError (a caller passing everything it has is a sign of a wrong declaration).
@@ -143,11 +150,14 @@ def stage_key(stage: Stage, cfg: DictConfig, upstream_keys: Mapping[str, str] | 
     extra = sorted(set(upstream_keys) - set(stage.needs))
     if extra:
         raise ValueError(f"stage {stage.name}: upstream keys given for stages it does not need: {extra}")
+    params = read_params(stage, cfg)
+    code = source_digest(sorted(target_modules(params) | ({module} if module else set())))
     return StageKey(
         {
             "stage": stage.name,
             "version": stage.version,
-            "params": read_params(stage, cfg),
+            "code": code,
+            "params": params,
             "upstream": {name: _check_full_key(upstream_keys[name]) for name in stage.needs},
         }
     )

@@ -143,7 +143,7 @@ class Executor:
         for node in self._active():
             cfg, stage = self._cfgs[node.name], self._stages[node.name]
             upstream = {need: runs[provider].key for need, provider in self._upstream(node).items()}
-            key = stage_key(stage, cfg, upstream)
+            key = stage_key(stage, cfg, upstream, node.module.__name__)
             entries = [self.cache.entry_dir(stage.name, key, o.entry) for o in self.objects]
             runs[node.name] = NodeRun(node, cfg, stage, key, entries)
         return runs

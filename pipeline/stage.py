@@ -40,8 +40,10 @@ class Stage:
 
     Attributes:
         name: folder-safe identifier, e.g. "render_observations".
-        version: bumped by hand when the stage's code changes what it writes (invalidates its cache
-            and, through the upstream keys, everything downstream).
+        version: bumped by hand when what it writes changes for a reason its Python source cannot
+            show (a data file or C kernel it reads; the source itself enters the key through
+            `pipeline.sources`); invalidates its cache and, through the upstream keys, everything
+            downstream.
         reads: dotted config keys whose resolved values define the output, e.g.
             ("dataset.name", "render.resolution", "seed"). Keys under hydra, paths or tracking are
             refused: where outputs go and how runs are logged never change what is computed.

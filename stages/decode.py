@@ -44,7 +44,7 @@ if TYPE_CHECKING:
     from pipeline.context import Context
     from stages.backbones.base import Backbone
 
-BASE_READS = ("decode", "backbone.name", "backbone.fingerprint")
+BASE_READS = ("decode", "backbone._target_", "backbone.name", "backbone.fingerprint")
 FILL_FILE = "hidden_fill.json"
 MEAN_PROBABILITY_EPS = 1e-6
 FILL_READS = ("guidance.fill_hidden", "guidance.fill_enclosure", "guidance.fill_min_views")

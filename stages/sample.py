@@ -27,7 +27,7 @@ from stages.inputs import member_inputs, object_inputs
 if TYPE_CHECKING:
     from pipeline.context import Context
 
-BASE_READS = ("method", "backbone.name", "backbone.fingerprint", "backbone.grid_resolution",
+BASE_READS = ("method", "backbone._target_", "backbone.name", "backbone.fingerprint", "backbone.grid_resolution",
               "sampler.rescale_t", "sampler.cfg_strength", "sampler.cfg_interval", "seed")
 
 
