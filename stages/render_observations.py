@@ -27,9 +27,9 @@ if TYPE_CHECKING:
 
 STAGE = Stage(
     name="render_observations", version=6,
-    reads=("dataset.name", "dataset.base_seed", "dataset.mesh_resolution", "dataset.extent", "dataset.up", "render.size",
-           "render.focal", "render.distance", "render.ring_views", "render.ring_elevation", "render.random_views",
-           "render.elevation_min", "render.elevation_max", "render.max_views", "seed"),
+    reads=("dataset._target_", "dataset.name", "dataset.base_seed", "dataset.mesh_resolution", "dataset.extent",
+           "dataset.up", "render.size", "render.focal", "render.distance", "render.ring_views", "render.ring_elevation",
+           "render.random_views", "render.elevation_min", "render.elevation_max", "render.max_views", "seed"),
     writes=("gt.glb", "views.npz", "cameras.json", "contact_sheet.png"),
     figures=("contact_sheet.png",),
     doc="Normalised GT mesh and RGB / mask / depth of the seeded view selection (levels are its prefixes).")

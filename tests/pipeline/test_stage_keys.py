@@ -98,3 +98,23 @@ def test_weights_enter_keys_by_content_not_path(tmp_path):
     copy.write_bytes(copy.read_bytes()[:-1] + b" ")
     changed = sampled_keys(str(copy))
     assert changed[0] != sampled_keys(None)[0] and changed[1] != sampled_keys(None)[1]
+
+
+def test_each_key_holds_the_code_its_node_runs():
+    """The mesh loader is the renders' code, the backbone the samples', the scoring only the scores'."""
+    from pipeline.sources import source_files, target_modules
+
+    cfg = compose_config([])
+    cfg.backbone.fingerprint = "f" * 64
+    runs = Executor(experiment_graph(cfg), Context(cfg), [_Object()], Cache("/nonexistent")).resolve()
+
+    def code(node: str) -> set[str]:
+        run = runs[node]
+        return set(source_files(target_modules(run.key.payload["params"]) | {run.node.module.__name__}))
+
+    assert {"stages.datasets.loaders", "stages.datasets.meshing", "stages.rendering.render"} <= code("render_observations")
+    assert {"stages.backbones.tiny.model", "stages.methods.ours", "stages.guidance.likelihoods",
+            "stages.guidance.schedules"} <= code("sample")
+    assert "stages.methods.ours" not in code("sample_prior") and "stages.backbones.tiny.model" in code("decode")
+    assert "stages.metrics.scoring" in code("align_score")
+    assert not any("stages.metrics.scoring" in code(node) for node in ("render_observations", "sample", "decode"))
