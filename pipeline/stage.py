@@ -1,7 +1,8 @@
 """The declaration of a pipeline stage: what it reads from the config, what it needs, what it writes.
 
-A stage's cache key is derived only from what it declares here (see `pipeline.cache.stage_key`),
-so the declaration is the single place that decides when an artifact is reused.
+A stage's cache key is derived from what it declares here and from the source code it runs (see
+`pipeline.cache.stage_key` and `pipeline.sources`), so the declaration is the single place in the
+config that decides when an artifact is reused.
 
 The stage protocol. Every stage module under `stages/` exports the same three things, and the
 generic executor (`pipeline.executor`) needs nothing else:
