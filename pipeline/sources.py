@@ -9,8 +9,10 @@ The code is the stage module's and every ``_target_`` component's among its para
 through their imports (every ``import`` in the file, also inside functions, except under
 ``if TYPE_CHECKING:``) as far as the imports stay in local source: the project's science package
 (``stages``) and any module whose file lies outside the interpreter's standard library and
-installed packages (a user's own module or package). Installed libraries are fixed by the
-environment; the plumbing (``pipeline``) decides where entries go, never what they hold. An
+installed packages (a user's own module or package). A ``_target_`` in an installed package
+(a library, or one's own package installed without ``-e``) enters by its distribution's name
+and version; the libraries the code imports are fixed by the environment, and the plumbing
+(``pipeline``) decides where entries go, never what they hold. An
 import of ``a.b`` depends on ``a/b.py``, not on the package ``a``'s ``__init__`` unless it is
 ``a`` that is imported (``from a import name``).
 
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import ast
 import hashlib
+import importlib.metadata
 import importlib.util
 import site
 import sys
@@ -39,14 +42,43 @@ PLUMBING_PACKAGE = "pipeline"
 def source_digest(module_names: Iterable[str]) -> str:
     """sha256 of the normalised source of every local module the named modules reach by import.
 
-    Names that are not local source (installed libraries, built-ins, modules made at run time
-    without a file) contribute nothing, so the digest of only those is the digest of nothing.
+    A named module of an installed package (a ``_target_`` in a library, or in one's own package
+    installed without ``-e``) enters by its distribution's name and version instead; the
+    standard library, built-ins and modules made at run time without a file contribute nothing.
     """
-    files = source_files(module_names)
+    names = sorted(set(module_names))
+    files = source_files(names)
     digest = hashlib.sha256()
     for name in sorted(files):
         digest.update(f"{name}\0{_normalised_source(files[name])}\0".encode("utf-8"))
+    for release in sorted({_distribution(name) for name in names if name not in files} - {""}):
+        digest.update(f"installed\0{release}\0".encode("utf-8"))
     return digest.hexdigest()
+
+
+def _distribution(name: str) -> str:
+    """``name==version`` of the installed distribution providing a module's top-level package,
+    '' for the standard library, the plumbing and what no distribution provides."""
+    top = name.split(".", 1)[0]
+    if top == PLUMBING_PACKAGE:
+        return ""
+    providers = sorted(set(_distributions().get(top, ())))
+    return ",".join(f"{dist}=={_version(dist)}" for dist in providers)
+
+
+@lru_cache(maxsize=1)
+def _distributions() -> Mapping[str, list[str]]:
+    """Top-level package -> the installed distributions providing it (read once a process)."""
+    return importlib.metadata.packages_distributions()
+
+
+@lru_cache(maxsize=None)
+def _version(distribution: str) -> str:
+    """An installed distribution's version."""
+    try:
+        return importlib.metadata.version(distribution)
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown"
 
 
 def source_files(module_names: Iterable[str]) -> dict[str, Path]:

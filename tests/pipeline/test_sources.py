@@ -93,9 +93,13 @@ def test_what_a_users_module_reaches(user_package: Path) -> None:
     assert files["myguidance.helpers"] == (user_package / "myguidance" / "helpers.py").resolve()
 
 
-def test_installed_libraries_and_the_plumbing_never_enter() -> None:
-    assert source_digest(["torch.nn", "omegaconf", "json", "pipeline.cache"]) == source_digest([])
-    assert source_files(["pipeline.executor", "hydra.utils"]) == {}
+def test_installed_libraries_enter_by_version_and_the_plumbing_never() -> None:
+    """A target in an installed package (one's own, installed without -e) is its release; what
+    the standard library or the plumbing holds adds nothing."""
+    assert source_files(["pipeline.executor", "hydra.utils", "torch.nn"]) == {}
+    assert source_digest(["json", "pipeline.cache", "pipeline"]) == source_digest([])
+    assert source_digest(["torch.nn"]) == source_digest(["torch.functional", "json"]) != source_digest([])
+    assert source_digest(["torch.nn"]) != source_digest(["omegaconf"])
 
 
 def test_the_science_a_method_reaches() -> None:
