@@ -1,6 +1,6 @@
 """The code in a stage's key (`pipeline.sources`): an edit to a user's own component or to the
 project's science recomputes what it changes, a comment or docstring edit recomputes nothing,
-installed libraries and the plumbing never enter."""
+an installed package enters by its version and the plumbing never."""
 from __future__ import annotations
 
 import importlib
@@ -10,6 +10,7 @@ import subprocess
 import sys
 import textwrap
 import types
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -36,11 +37,13 @@ def _write(path: Path, text: str) -> None:
 
 
 @pytest.fixture
-def user_package(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
-    """A user's package outside the project, on sys.path: a schedule whose factor a helper gives."""
+def user_package(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
+    """A user's package outside the project, on sys.path: a schedule whose factor a helper gives
+    (and a module only type checkers import)."""
     root = tmp_path / "userlib"
     _write(root / "myguidance" / "__init__.py", "")
     _write(root / "myguidance" / "helpers.py", "FACTOR = 2.0\n")
+    _write(root / "myguidance" / "typing_only.py", "Hint = float\n")
     _write(root / "myguidance" / "schedule.py", """\
         '''A user's guidance schedule.'''
         from typing import TYPE_CHECKING
