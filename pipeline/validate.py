@@ -14,6 +14,7 @@ from hydra.errors import InstantiationException
 from hydra.utils import instantiate
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
+from stages.backbones.base import time_grid
 from stages.datasets.captures import is_capture_dataset
 from stages.guidance.lattice_kernel import ENERGY_KERNELS, KernelUnavailable, use_kernel
 from stages.guidance.ray_likelihood import REDUCTIONS, TERMS
@@ -148,6 +149,21 @@ def _named(cfg: DictConfig, choice: str, table: str) -> Any:
     return component(cfg, f"{table}.{name}")
 
 
+def _schedule(cfg: DictConfig) -> None:
+    """The chosen schedule gives a finite multiplier >= 0 at every time the sampler steps through:
+    one's own schedule returning a negative weight would push the samples away from the
+    observations, a NaN would fall back to the unguided velocity at every step, both silently."""
+    schedule = _named(cfg, "guidance.schedule", "guidance.schedules")
+    key = f"guidance.schedules.{cfg.guidance.schedule}"
+    for t in time_grid(cfg.sampler.steps, cfg.sampler.rescale_t)[:-1].tolist():
+        try:
+            value = float(schedule(t))
+        except Exception as exc:  # one's own component may fail in any way; name it and the time
+            raise ConfigError(f"{key}: calling it at t={t:.4g} raised {type(exc).__name__}: {exc}") from exc
+        _require(math.isfinite(value) and value >= 0, f"{key}(t={t:.4g})", value,
+                 "a schedule must give a finite multiplier >= 0 of guidance.lambda_g at every step")
+
+
 def validate(cfg: DictConfig) -> None:
     """Raise ConfigError naming the first bad key."""
     missing = sorted(OmegaConf.missing_keys(cfg))
@@ -169,7 +185,7 @@ def validate(cfg: DictConfig) -> None:
     _require(g.terms in TERMS, "guidance.terms", g.terms, f"must be one of {TERMS}")
     _require(g.fill_enclosure <= 6, "guidance.fill_enclosure", g.fill_enclosure, "counts axis directions: 0 to 6")
     _require(0 <= g.cooldown_start <= 1, "guidance.cooldown_start", g.cooldown_start, "must be in [0, 1]")
-    _named(cfg, "guidance.schedule", "guidance.schedules")
+    _schedule(cfg)
     _named(cfg, "guidance.likelihood", "guidance.likelihoods")
     _guidance_settings(g)
     lo, hi = cfg.sampler.cfg_interval

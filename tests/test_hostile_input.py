@@ -512,3 +512,35 @@ def test_a_depth_view_whose_pose_is_given_the_common_wrong_way_is_refused_with_t
     (tmp_path / "far.json").write_text(json.dumps({"views": [view | {"cam_to_world": far.tolist()}]}))
     with pytest.raises(ValueError, match=r"observations\.frame=mesh\)$"):
         load_user_observation(tmp_path / "far.json")
+
+
+OWN_SCHEDULES = '''
+class Negative:
+    def __call__(self, t):
+        return 1.0 - 2.0 * t
+
+
+class NotANumber:
+    def __call__(self, t):
+        return float("nan") if t > 0.3 else 1.0
+
+
+class Raising:
+    def __call__(self, t):
+        return 1.0 / (0.5 - t)
+'''
+
+
+@pytest.mark.parametrize("name,message", [("Negative", r"\(t=0\.5\d*\)=-0\.\d+: a schedule must give a finite"),
+                                          ("NotANumber", r"\(t=0\.3\d*\)=nan: a schedule must give a finite"),
+                                          ("Raising", "calling it at t=0.5 raised ZeroDivisionError")])
+def test_own_schedules_that_give_no_usable_weight_are_refused(name, message, tmp_path, monkeypatch):
+    """Before, a schedule of one's own returning a negative weight guided away from the
+    observations, and a NaN fell back to the unguided velocity at every step, both silently."""
+    (tmp_path / "own_schedules.py").write_text(OWN_SCHEDULES)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    cfg = compose_config(["debug=default", "sampler.steps=20", f"paths.outputs={tmp_path}",
+                          f"+guidance.schedules.own={{_target_: own_schedules.{name}}}", "guidance.schedule=own"])
+    with pytest.raises(ConfigError, match=rf"guidance\.schedules\.own.*{message}"):
+        Experiment(cfg, progress=False)
+    monkeypatch.delitem(sys.modules, "own_schedules", raising=False)
