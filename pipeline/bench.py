@@ -66,7 +66,7 @@ from stages.metrics.perceptual import PerceptualMetric, ReferenceFeatures
 from stages.metrics.scoring import score_object
 
 if TYPE_CHECKING:
-    from stages.guidance.likelihoods import SubvoxelLikelihood, VoxelLikelihood
+    from stages.guidance.likelihoods import Likelihood
     from stages.guidance.ray_likelihood import BatchedRayObservations
     from stages.inputs import ObjectInputs
 
@@ -157,7 +157,7 @@ def step_costs(cfg: DictConfig, bb: Backbone, inputs: list[ObjectInputs], batche
     return costs
 
 
-def energy_alone(cfg: DictConfig, likelihood: VoxelLikelihood | SubvoxelLikelihood, obs: BatchedRayObservations,
+def energy_alone(cfg: DictConfig, likelihood: Likelihood, obs: BatchedRayObservations,
                  logits: torch.Tensor, chunk: int, factor: int | None) -> Callable[[], torch.Tensor]:
     """A call computing the guided step's energy (:func:`ray_energy`, its decoder left out) and
     its gradient on fixed decoded ``logits``: in chunks of ``chunk`` objects as the step computes

@@ -16,6 +16,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from stages.backbones.base import time_grid
 from stages.datasets.captures import is_capture_dataset
+from stages.guidance.likelihoods import LIKELIHOOD_MEMBERS
 from stages.guidance.lattice_kernel import ENERGY_KERNELS, KernelUnavailable, use_kernel
 from stages.guidance.ray_likelihood import REDUCTIONS, TERMS
 from stages.methods.ours import guidance_settings
@@ -164,6 +165,17 @@ def _schedule(cfg: DictConfig) -> None:
                  "a schedule must give a finite multiplier >= 0 of guidance.lambda_g at every step")
 
 
+def _likelihood(cfg: DictConfig) -> None:
+    """The chosen likelihood has what guidance and the scoring call (one's own class missing one
+    failed after the renders, in the observations stage or at the end of pipeline.quality)."""
+    likelihood = _named(cfg, "guidance.likelihood", "guidance.likelihoods")
+    missing = [name for name in LIKELIHOOD_MEMBERS if not hasattr(likelihood, name)]
+    key = f"guidance.likelihoods.{cfg.guidance.likelihood}"
+    _require(not missing, key, type(likelihood).__name__,
+             f"has no {', '.join(missing)}: a likelihood needs {', '.join(LIKELIHOOD_MEMBERS)} "
+             "(stages.guidance.likelihoods.Likelihood)")
+
+
 def validate(cfg: DictConfig) -> None:
     """Raise ConfigError naming the first bad key."""
     missing = sorted(OmegaConf.missing_keys(cfg))
@@ -186,7 +198,7 @@ def validate(cfg: DictConfig) -> None:
     _require(g.fill_enclosure <= 6, "guidance.fill_enclosure", g.fill_enclosure, "counts axis directions: 0 to 6")
     _require(0 <= g.cooldown_start <= 1, "guidance.cooldown_start", g.cooldown_start, "must be in [0, 1]")
     _schedule(cfg)
-    _named(cfg, "guidance.likelihood", "guidance.likelihoods")
+    _likelihood(cfg)
     _guidance_settings(g)
     lo, hi = cfg.sampler.cfg_interval
     _require(0 <= lo <= hi <= 1, "sampler.cfg_interval", [lo, hi], "must be [lo, hi] with 0 <= lo <= hi <= 1")

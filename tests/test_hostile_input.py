@@ -544,3 +544,18 @@ def test_own_schedules_that_give_no_usable_weight_are_refused(name, message, tmp
     with pytest.raises(ConfigError, match=rf"guidance\.schedules\.own.*{message}"):
         Experiment(cfg, progress=False)
     monkeypatch.delitem(sys.modules, "own_schedules", raising=False)
+
+
+def test_an_own_likelihood_without_the_protocol_is_refused_naming_what_it_lacks(tmp_path, monkeypatch):
+    """Before, a likelihood of one's own without ``violations`` or ``grid_logits`` failed after the
+    renders, in the observations stage or at the end of pipeline.quality."""
+    (tmp_path / "own_likelihoods.py").write_text("class CountsOnly:\n    def observe(self, rays, resolution):\n"
+                                                 "        return None\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    cfg = compose_config(["debug=default", f"paths.outputs={tmp_path}",
+                          "+guidance.likelihoods.own={_target_: own_likelihoods.CountsOnly}", "guidance.likelihood=own"])
+    with pytest.raises(ConfigError, match=r"guidance\.likelihoods\.own='CountsOnly': has no lattice_factor, "
+                                          r"grid_logits, violations: a likelihood needs"):
+        Experiment(cfg, progress=False)
+    assert not (tmp_path / "cache").exists()
+    monkeypatch.delitem(sys.modules, "own_likelihoods", raising=False)

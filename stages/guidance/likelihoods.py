@@ -38,6 +38,7 @@ the truth.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -107,6 +108,29 @@ def _cell_centres(flat: torch.Tensor, resolution: int) -> np.ndarray:
     i, rem = flat // (resolution * resolution), flat % (resolution * resolution)
     ijk = torch.stack([i, rem // resolution, rem % resolution], dim=1).double()
     return ((ijk + 0.5) / resolution - 0.5).numpy()
+
+
+class Likelihood(Protocol):
+    """What guidance, the observations stage and ``pipeline.quality`` need of a likelihood:
+    ``VoxelLikelihood`` and ``SubvoxelLikelihood`` are two, and one's own is a
+    ``guidance.likelihoods`` entry whose class has these four."""
+
+    @property
+    def lattice_factor(self) -> int:
+        """Cells of the likelihood's grid per voxel side (1: the decoder's own grid)."""
+
+    def observe(self, rays: Rays, resolution: int) -> RayObservations:
+        """One object's fixed rays as count grids on the likelihood's grid (computed once)."""
+
+    def grid_logits(self, logits: torch.Tensor) -> torch.Tensor:
+        """The decoder's (B, R, R, R) logits on the likelihood's grid."""
+
+    def violations(self, rays: Rays, occupancy: torch.Tensor) -> torch.Tensor:
+        """Per ray: does an (R, R, R) boolean occupancy grid contradict the likelihood?"""
+
+
+LIKELIHOOD_MEMBERS = tuple(name for name in vars(Likelihood) if not name.startswith("_"))
+"""The members a likelihood must have, as :class:`Likelihood` declares them."""
 
 
 @dataclass(frozen=True)

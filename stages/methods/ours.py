@@ -22,7 +22,7 @@ from stages.methods.resume import TrajectoryCheckpoints, TrajectoryStore, milest
 from stages.observations import RaySet
 
 if TYPE_CHECKING:
-    from stages.guidance.likelihoods import SubvoxelLikelihood, VoxelLikelihood
+    from stages.guidance.likelihoods import Likelihood
 
 
 DECODE_GUIDANCE_KEYS = ("fill_hidden", "fill_enclosure", "fill_min_views", "fill_closed")
@@ -34,7 +34,7 @@ def guidance_reads(cfg: DictConfig) -> tuple[str, ...]:
     return tuple(f"guidance.{key}" for key in cfg.guidance if key not in DECODE_GUIDANCE_KEYS)
 
 
-def likelihood_of(g: DictConfig) -> VoxelLikelihood | SubvoxelLikelihood:
+def likelihood_of(g: DictConfig) -> Likelihood:
     """The configured likelihood component (``guidance.likelihoods[guidance.likelihood]``)."""
     return instantiate(g.likelihoods[g.likelihood])
 
@@ -56,7 +56,7 @@ def likelihood_rays(r: RaySet) -> Rays:
     return Rays.make(r.origins, r.points, r.background_origins, r.background_dirs)
 
 
-def observe(likelihood: VoxelLikelihood | SubvoxelLikelihood, objects: list[ObjectInputs],
+def observe(likelihood: Likelihood, objects: list[ObjectInputs],
             backbone: Backbone) -> BatchedRayObservations:
     """Each object's rays on the likelihood's grid (the observations stage's counts, or counted
     here), batched for the energy of a step; an object none of whose rays reach the grid is refused."""
@@ -77,7 +77,7 @@ def energy_of(backbone: Backbone, objects: list[ObjectInputs], cfg: DictConfig) 
                       g.terms, likelihood.grid_logits, cfg.backbone.energy_chunk, kernel_factor(likelihood, cfg))
 
 
-def kernel_factor(likelihood: VoxelLikelihood | SubvoxelLikelihood, cfg: DictConfig) -> int | None:
+def kernel_factor(likelihood: Likelihood, cfg: DictConfig) -> int | None:
     """The likelihood's lattice factor where ``backbone.energy_kernel`` runs the compiled energy
     kernel on this machine, else None (the PyTorch path)."""
     return likelihood.lattice_factor if use_kernel(cfg.backbone.energy_kernel, cfg.backbone.device) else None
