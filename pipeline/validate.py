@@ -16,8 +16,8 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from stages.backbones.base import time_grid
 from stages.datasets.captures import is_capture_dataset
-from stages.guidance.likelihoods import LIKELIHOOD_MEMBERS
 from stages.guidance.lattice_kernel import ENERGY_KERNELS, KernelUnavailable, use_kernel
+from stages.guidance.likelihoods import LIKELIHOOD_MEMBERS
 from stages.guidance.ray_likelihood import REDUCTIONS, TERMS
 from stages.methods.ours import guidance_settings
 from stages.metrics.chamfer import CHAMFER_REDUCTIONS
