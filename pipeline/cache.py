@@ -151,7 +151,7 @@ def stage_key(stage: Stage, cfg: DictConfig, upstream_keys: Mapping[str, str] | 
     if extra:
         raise ValueError(f"stage {stage.name}: upstream keys given for stages it does not need: {extra}")
     params = read_params(stage, cfg)
-    code = source_digest(sorted(target_modules(params) | ({module} if module else set())))
+    code = source_digest(target_modules(params) | ({module} if module else set()))
     return StageKey(
         {
             "stage": stage.name,

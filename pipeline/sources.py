@@ -31,6 +31,7 @@ import site
 import sys
 import sysconfig
 from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
@@ -50,7 +51,7 @@ def source_digest(module_names: Iterable[str]) -> str:
     files = source_files(names)
     digest = hashlib.sha256()
     for name in sorted(files):
-        digest.update(f"{name}\0{_normalised_source(files[name])}\0".encode("utf-8"))
+        digest.update(f"{name}\0{_read(files[name]).text}\0".encode("utf-8"))
     for release in sorted({_distribution(name) for name in names if name not in files} - {""}):
         digest.update(f"installed\0{release}\0".encode("utf-8"))
     return digest.hexdigest()
@@ -137,7 +138,7 @@ def _closure(name: str) -> dict[str, Path]:
         if path is None:
             continue
         found[current] = path
-        pending.extend(_imports(current, path, *_file_state(path)))
+        pending.extend(_imports(current, path))
     return found
 
 
@@ -202,35 +203,76 @@ def _file_state(path: Path) -> tuple[int, int]:
     return stat.st_mtime_ns, stat.st_size
 
 
+@dataclass(frozen=True)
+class _Source:
+    """One state of a source file, parsed once: its text as its syntax tree prints it without
+    docstrings (comments and layout gone), and the imports it runs, each ``(level, module,
+    names)``: ``import a.b`` is ``(0, "a.b", ())``, ``from ..a import b`` is ``(2, "a", ("b",))``."""
+
+    text: str
+    imports: tuple[tuple[int, str, tuple[str, ...]], ...]
+
+
+def _read(path: Path) -> _Source:
+    """A file's :class:`_Source`, parsed again only after an edit."""
+    return _parsed(path, *_file_state(path))
+
+
 @lru_cache(maxsize=4096)
-def _imports(name: str, path: Path, mtime_ns: int, size: int) -> tuple[str, ...]:
-    """The absolute names of the modules a file imports (relative imports resolved), skipping
-    what only type checkers import; ``from a import b`` names both ``a`` and ``a.b``."""
-    tree = _parse(path)
-    if tree is None:
-        return ()
-    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
-    names: list[str] = []
+def _parsed(path: Path, mtime_ns: int, size: int) -> _Source:
+    """The cached body of :func:`_read` for one state of the file (raw text and no imports when
+    it does not parse)."""
+    try:
+        tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    except (SyntaxError, UnicodeDecodeError, ValueError):
+        return _Source(path.read_bytes().decode("utf-8", errors="replace"), ())
+    imports = tuple(_import_records(tree))
+    _strip_docstrings(tree)
+    return _Source(ast.unparse(tree), imports)
+
+
+def _import_records(tree: ast.Module) -> Iterator[tuple[int, str, tuple[str, ...]]]:
+    """The ``(level, module, names)`` of every import a tree runs, skipping what only type
+    checkers import."""
     for node in _runtime_nodes(tree):
         if isinstance(node, ast.Import):
-            names.extend(alias.name for alias in node.names)
+            yield from ((0, alias.name, ()) for alias in node.names)
         elif isinstance(node, ast.ImportFrom):
-            base = _absolute(node, package)
-            if base:
-                names.append(base)
-                names.extend(f"{base}.{alias.name}" for alias in node.names if alias.name != "*")
-    return tuple(dict.fromkeys(names))
+            yield node.level, node.module or "", tuple(alias.name for alias in node.names if alias.name != "*")
 
 
-def _absolute(node: ast.ImportFrom, package: str) -> str:
-    """The absolute module of ``from ... import``, '' when a relative one climbs out of the tree."""
-    if not node.level:
-        return node.module or ""
+def _strip_docstrings(tree: ast.Module) -> None:
+    """Remove the docstring of the module and of every class and function, in place."""
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)):
+            body = node.body
+            if body and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant) \
+                    and isinstance(body[0].value.value, str):
+                node.body = body[1:] or [ast.Pass()]
+
+
+def _imports(name: str, path: Path) -> list[str]:
+    """The absolute names of the modules a file imports (relative imports resolved against its
+    package); ``from a import b`` names both ``a`` and ``a.b``."""
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    names: list[str] = []
+    for level, module, imported in _read(path).imports:
+        base = _absolute(level, module, package)
+        if base:
+            names.append(base)
+            names.extend(f"{base}.{item}" for item in imported)
+    return names
+
+
+def _absolute(level: int, module: str, package: str) -> str:
+    """The absolute module of an import, '' when a relative one climbs out of the tree."""
+    if not level:
+        return module
     parts = package.split(".") if package else []
-    if node.level - 1 > len(parts):
+    if level - 1 > len(parts):
         return ""
-    base = parts[: len(parts) - (node.level - 1)]
-    return ".".join(base + ([node.module] if node.module else []))
+    base = parts[: len(parts) - (level - 1)]
+    return ".".join(base + ([module] if module else []))
 
 
 def _runtime_nodes(tree: ast.AST) -> Iterator[ast.AST]:
@@ -250,31 +292,3 @@ def _is_type_checking(test: ast.expr) -> bool:
     """``TYPE_CHECKING`` or ``typing.TYPE_CHECKING``."""
     return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
         isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
-
-
-def _parse(path: Path) -> ast.Module | None:
-    """A file's syntax tree, None when it does not parse (its raw text is digested then)."""
-    try:
-        return ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
-    except (SyntaxError, UnicodeDecodeError, ValueError):
-        return None
-
-
-def _normalised_source(path: Path) -> str:
-    """A file's source as its syntax tree prints it without docstrings (comments and layout gone)."""
-    return _normalised(path, *_file_state(path))
-
-
-@lru_cache(maxsize=4096)
-def _normalised(path: Path, mtime_ns: int, size: int) -> str:
-    """The cached body of :func:`_normalised_source` for one state of the file."""
-    tree = _parse(path)
-    if tree is None:
-        return path.read_bytes().decode("utf-8", errors="replace")
-    for node in ast.walk(tree):
-        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)):
-            body = node.body
-            if body and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant) \
-                    and isinstance(body[0].value.value, str):
-                node.body = body[1:] or [ast.Pass()]
-    return ast.unparse(tree)
